@@ -1,0 +1,54 @@
+"""The `cddrive` Typer app: one small module per command, composed here.
+
+Pattern for a command module `cddrive_cli/cmd_<name>.py`:
+
+    app = typer.Typer()
+
+    @app.command("<name>")
+    @handle_errors                      # from cddrive_cli.console: CddriveError -> message + exit 2
+    def run(...flags...):               # flags -> frozen config (pipelines.core.config.layer_config)
+        ...                             # -> one stage function -> render (console.out / render_table)
+"""
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+from .console import setup_logging
+
+#: command name -> module; each module defines `app = typer.Typer()` with one `@app.command(name)`.
+COMMANDS = {
+    "synth": "cddrive_cli.cmd_synth",
+    "extract": "cddrive_cli.cmd_extract",
+    "build-vocab": "cddrive_cli.cmd_build_vocab",
+    "cache-metrics": "cddrive_cli.cmd_cache_metrics",
+    "score": "cddrive_cli.cmd_score",
+    "pipeline": "cddrive_cli.cmd_pipeline",
+}
+
+app = typer.Typer(name="cddrive", help="CdDrive on NAVSIM: data, vocabularies, metrics, training, evaluation.",
+                  no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging on stderr.")) -> None:
+    setup_logging(verbose)
+
+
+for _name, _module in COMMANDS.items():
+    try:
+        _mod = importlib.import_module(_module)
+    except ModuleNotFoundError as exc:  # a command under construction must not break the others
+        if exc.name != _module:
+            raise
+        continue
+    app.add_typer(_mod.app)  # merged: each module registers its command under its own name
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""cddrive's library: data layers, the synthetic world and NAVSIM's metrics. No Typer, no print()."""

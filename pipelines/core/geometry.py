@@ -1,0 +1,115 @@
+"""SE(2) geometry over arrays of any leading batch shape.
+
+Conventions (NAVSIM's): metres and radians; a pose is (x, y, heading); heading is wrapped to
+(-pi, pi]; the local frame has its origin at the ego rear axle, x forward and y left.
+
+Reproduces NAVSIM's `convert_absolute_to_relative_se2_array` / nuPlan's
+`absolute_to_relative_poses` and `relative_to_absolute_poses` (restated, not copied).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to (-pi, pi].
+
+    Args:
+        angle: (...) radians.
+    Returns:
+        (...) radians in (-pi, pi].
+    """
+    a = np.asarray(angle, dtype=np.float64)
+    wrapped = np.mod(a + np.pi, TWO_PI) - np.pi  # [-pi, pi)
+    return np.where(wrapped == -np.pi, np.pi, wrapped)
+
+
+def global_to_local(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Express global poses in the frame of `origin`.
+
+    Args:
+        poses: (..., n, 3) global (x, y, heading).
+        origin: (..., 3) global pose of the local frame (broadcast against poses' leading dims).
+    Returns:
+        (..., n, 3) local (x, y, heading), heading wrapped to (-pi, pi].
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)[..., None, :]  # (..., 1, 3)
+    dx = poses[..., 0] - origin[..., 0]
+    dy = poses[..., 1] - origin[..., 1]
+    c, s = np.cos(origin[..., 2]), np.sin(origin[..., 2])
+    x = c * dx + s * dy
+    y = -s * dx + c * dy
+    h = wrap_angle(poses[..., 2] - origin[..., 2])
+    return np.stack([x, y, h], axis=-1)
+
+
+def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Map local poses in the frame of `origin` to the global frame (inverse of `global_to_local`).
+
+    Args:
+        poses: (..., n, 3) local (x, y, heading).
+        origin: (..., 3) global pose of the local frame.
+    Returns:
+        (..., n, 3) global (x, y, heading), heading wrapped to (-pi, pi].
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)[..., None, :]
+    c, s = np.cos(origin[..., 2]), np.sin(origin[..., 2])
+    x = origin[..., 0] + c * poses[..., 0] - s * poses[..., 1]
+    y = origin[..., 1] + s * poses[..., 0] + c * poses[..., 1]
+    h = wrap_angle(poses[..., 2] + origin[..., 2])
+    return np.stack([x, y, h], axis=-1)
+
+
+def rotate_points(xy: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Rotate 2-D vectors counter-clockwise.
+
+    Args:
+        xy: (..., 2) vectors.
+        angle: (...) or scalar radians, broadcast against xy[..., 0].
+    Returns:
+        (..., 2) rotated vectors.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
+def yaw_from_quaternion(q_wxyz: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions, as pyquaternion's `yaw_pitch_roll[0]` gives it.
+
+    The quaternion is normalised first, as pyquaternion does.
+
+    Args:
+        q_wxyz: (..., 4) quaternions in w, x, y, z order.
+    Returns:
+        (...) yaw in radians, (-pi, pi].
+    """
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quaternion_from_yaw(yaw: np.ndarray | float) -> np.ndarray:
+    """(w, x, y, z) quaternion of a rotation about +z.
+
+    Args:
+        yaw: (...) radians.
+    Returns:
+        (..., 4) unit quaternions, w >= 0.
+    """
+    yaw = np.asarray(yaw, dtype=np.float64)
+    half = 0.5 * yaw
+    w, z = np.cos(half), np.sin(half)
+    sign = np.where(w < 0, -1.0, 1.0)
+    zeros = np.zeros_like(yaw)
+    return np.stack([w * sign, zeros, zeros, z * sign], axis=-1)
+
+
+def unwrap_angle(angle: np.ndarray, axis: int = -1) -> np.ndarray:
+    """`np.unwrap` along an axis (radians), kept here so callers need not remember the period."""
+    return np.unwrap(np.asarray(angle, dtype=np.float64), axis=axis)

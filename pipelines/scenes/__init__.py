@@ -1,0 +1,1 @@
+"""NAVSIM/OpenScene logs, nuPlan GeoPackage maps, scene filters and point clouds: read and write."""
