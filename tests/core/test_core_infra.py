@@ -1,0 +1,91 @@
+import os
+from dataclasses import dataclass
+
+import pytest
+
+from pipelines.core.atomic import atomic_path, write_json_atomic
+from pipelines.core.config import config_hash, layer_config
+from pipelines.core.errors import ConfigError, ManifestMismatchError, MissingDataError
+from pipelines.core.executors import ExecutorConfig, run_tasks
+from pipelines.core.failures import Failure, read_failures, write_failures
+from pipelines.core.manifest import read_manifest, write_manifest
+
+
+@dataclass(frozen=True)
+class Cfg:
+    k: int = 256
+    weight: float = 1.0
+    name: str = "x"
+    dims: tuple[int, ...] = (8, 3)
+    seed: int | None = None
+
+
+def test_layering_order_and_coercion():
+    cfg = layer_config(Cfg, {"k": 16, "weight": 2, "dims": [4, 3]}, {"k": 32, "name": None})
+    assert cfg == Cfg(k=32, weight=2.0, name="x", dims=(4, 3))
+    assert isinstance(cfg.weight, float)
+
+
+def test_unknown_and_mistyped_keys():
+    with pytest.raises(ConfigError, match="unknown config key 'kk'"):
+        layer_config(Cfg, {"kk": 1})
+    with pytest.raises(ConfigError, match="'k'"):
+        layer_config(Cfg, {"k": "many"})
+
+
+def test_config_hash_is_stable_and_sensitive():
+    assert config_hash(Cfg()) == config_hash(Cfg())
+    assert config_hash(Cfg()) != config_hash(Cfg(k=8))
+
+
+def test_manifest_round_trip_and_mismatch(tmp_path):
+    write_manifest(tmp_path, "build-vocab", Cfg(), dims={"K": 256, "num_poses": 8})
+    m = read_manifest(tmp_path, stage="build-vocab")
+    assert m.dims["K"] == 256 and m.config["k"] == 256
+    with pytest.raises(ManifestMismatchError, match="extract"):
+        read_manifest(tmp_path, stage="extract")
+    with pytest.raises(ManifestMismatchError, match="num_poses"):
+        m.require(num_poses=10)
+    with pytest.raises(MissingDataError):
+        read_manifest(tmp_path / "nothing")
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("interrupted")
+    assert target.read_bytes() == b"old"
+    assert os.listdir(tmp_path) == ["out.bin"]
+    write_json_atomic(target, {"a": 1})
+    assert target.read_text().strip().startswith("{")
+
+
+def _square_or_fail(x):
+    if x == 3:
+        raise ValueError("three is bad")
+    return x * x
+
+
+@pytest.mark.parametrize("kind,workers", [("serial", 1), ("process", 2)])
+def test_run_tasks_collects_results_and_errors(kind, workers):
+    out = dict(run_tasks(_square_or_fail, range(6), ExecutorConfig(kind=kind, workers=workers)))
+    assert {k: v for k, v in out.items() if k != 3} == {0: 0, 1: 1, 2: 4, 4: 16, 5: 25}
+    assert isinstance(out[3], ValueError)
+
+
+def test_executor_config_validation():
+    with pytest.raises(ConfigError):
+        ExecutorConfig(kind="dask")
+    with pytest.raises(ConfigError):
+        ExecutorConfig(workers=-1)
+
+
+def test_failures_file_round_trip(tmp_path):
+    fails = [Failure.from_exception("extract", "log_a", ValueError("bad pose"))]
+    write_failures(tmp_path / "failures.parquet", fails)
+    assert read_failures(tmp_path / "failures.parquet") == fails
+    write_failures(tmp_path / "empty.parquet", [])
+    assert read_failures(tmp_path / "empty.parquet") == []
