@@ -1,0 +1,61 @@
+"""`cddrive cache-metrics`: build (or reuse) a split's metric cache and score a vocabulary in every scene."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from pipelines.core.config import layer_config, read_toml
+from pipelines.core.executors import ExecutorConfig
+from pipelines.pdm.stages import MetricCacheStageConfig, cache_metrics
+from pipelines.scenes.filters import resolve_split
+from pipelines.scenes.paths import DataPaths
+
+from .console import RichProgress, handle_errors, out, print_failures, render_table
+
+app = typer.Typer()
+
+
+@app.command("cache-metrics")
+@handle_errors
+def cache_metrics_cmd(
+    split: str = typer.Option(..., "--split", help="Split name (navtrain, navtest, mini, ...) or a YAML."),
+    vocab: Path = typer.Option(..., "--vocab", help="Vocabulary .npy of shape (K, n, 3), local poses."),
+    out_dir: Path = typer.Option(..., "--out", help="Output directory for targets/, human/, summary.json."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache directory [<out>/metric_cache]."),
+    benchmark: Optional[str] = typer.Option(None, "--benchmark", help="v1 (PDMS) or v2 (EPDMS) [v2]."),
+    data_root: Optional[Path] = typer.Option(None, "--data-root", help="OpenScene data root [$OPENSCENE_DATA_ROOT]."),
+    maps_root: Optional[Path] = typer.Option(None, "--maps-root", help="nuPlan maps root [$NUPLAN_MAPS_ROOT]."),
+    splits_dir: Optional[Path] = typer.Option(None, "--splits-dir", help="Folder holding train_test_split/."),
+    scene_filter: Optional[Path] = typer.Option(None, "--scene-filter", help="Scene-filter YAML overriding the split's."),
+    data_split: Optional[str] = typer.Option(None, "--data-split", help="Log folder under navsim_logs/."),
+    vocab_interval: Optional[float] = typer.Option(None, "--vocab-interval", help="Seconds between poses [0.5]."),
+    overwrite: Optional[bool] = typer.Option(None, "--overwrite", help="Redo finished shards."),
+    fail_fast: Optional[bool] = typer.Option(None, "--fail-fast", help="Stop at the first failed scene."),
+    executor: str = typer.Option("process", "--executor", help="process, serial or ray."),
+    workers: int = typer.Option(0, "--workers", help="Parallel workers (0 = one per core)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (with --executor ray)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [cache_metrics] section sets defaults."),
+) -> None:
+    """Score every vocabulary entry in every scene; print the vocabulary's upper bound and mean sub-scores."""
+    toml = read_toml(config).get("cache_metrics", {}) if config else {}
+    cfg = layer_config(MetricCacheStageConfig, toml, {"benchmark": benchmark, "overwrite": overwrite,
+                                                      "fail_fast": fail_fast, "vocab_interval_s": vocab_interval})
+    paths = DataPaths.resolve(data_root, maps_root, splits_dir)
+    resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
+                             data_split=data_split)
+    cache_dir = cache_dir or out_dir / "metric_cache"
+    result = cache_metrics(resolved, paths.maps_root, cache_dir, vocab, out_dir, cfg,
+                           executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
+                           progress=RichProgress(unit="logs"))
+    rows = [(name, result.oracle_subscores.get(name, float("nan")), mean)
+            for name, mean in result.mean_subscores.items()]
+    render_table(f"vocabulary of {result.vocab_size} on {resolved.name} ({cfg.benchmark}), {result.n_scenes} scenes",
+                 ["sub-score", "best entry (oracle)", "mean over entries"], rows)
+    out.print(f"upper bound (mean over scenes of the best entry's score): {result.upper_bound:.4f}")
+    out.print(f"metric cache: {result.cache.n_scenes} scenes built, {result.cache.n_skipped_logs} logs reused "
+              f"({result.cache.elapsed_s:.1f} s); total {result.elapsed_s:.1f} s")
+    print_failures(result.failures, result.failures_path)
+    out.print(f"targets: {result.out_dir / 'targets'}")
+    out.print(f"manifest: {result.manifest_path}")

@@ -1,0 +1,607 @@
+"""Stage functions behind `cddrive cache-metrics` and `cddrive score`.
+
+- `build_metric_cache`: every scene of a split -> its ScoringContext (cache.py), sharded by log, one Arrow
+  shard per log written atomically (store.py); a rerun skips finished shards unless `overwrite`; a scene
+  that fails (missing map or route, too few frames) is recorded in `failures.parquet` with its reason and the
+  run goes on (`fail_fast` stops at the first, after keeping the shards already written).
+- `cache_metrics`: builds (or reuses) the cache, then scores a vocabulary (K, n, 3) in every scene with the
+  version's scorer: `targets/<log>.parquet`, one row per (token, vocabulary index) with a column per
+  sub-score plus raw progress and the score; `human/<log>.parquet`, the human's sub-scores per scene (so
+  targets with and without NAVSIM's human-penalty filter can be derived); the vocabulary upper bound = mean
+  over scenes of the best entry's score, and the mean sub-scores.
+- `score_file`: trajectories from Parquet rows (token, candidate, poses) or one `.npy` (K, n, 3) applied to
+  every scene -> per-candidate sub-scores Parquet and a summary of means.
+
+EP follows NAVSIM's evaluation semantics (each candidate normalised against the PDM-Closed reference only),
+as the scorer's `score_trajectories` computes it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipelines.core.atomic import atomic_path, write_json_atomic
+from pipelines.core.errors import (CddriveError, ConfigError, DataFormatError, EmptySelectionError,
+                                   InvalidTrajectoryError, ManifestMismatchError, MissingDataError)
+from pipelines.core.executors import ExecutorConfig, run_tasks
+from pipelines.core.failures import FAILURES_NAME, Failure, read_failures, write_failures
+from pipelines.core.manifest import read_manifest, write_manifest
+from pipelines.core.progress import NullProgress, Progress
+from pipelines.scenes.filters import SceneFilter, Split, scene_windows
+
+from .cache import MetricCacheConfig, build_context
+from .context import BENCHMARK_VERSIONS, SceneType
+from .store import STAGE, MetricCacheStore, Shard, shard_done, shard_path, write_cache_manifest, write_shard
+
+log = logging.getLogger(__name__)
+
+TARGETS_DIR = "targets"
+HUMAN_DIR = "human"
+SUMMARY_NAME = "summary.json"
+TARGETS_STAGE = "cache-metrics"
+SCORE_STAGE = "score"
+
+
+@dataclass(frozen=True)
+class MetricCacheStageConfig:
+    """benchmark: "v1" | "v2"; overwrite: redo finished shards; fail_fast: stop at the first failure;
+    map_radius_m: drivable-map query half-size; vocab_interval_s: sampling of vocabulary poses (s)."""
+
+    benchmark: str = "v2"
+    overwrite: bool = False
+    fail_fast: bool = False
+    map_radius_m: float = 100.0
+    vocab_interval_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.benchmark not in BENCHMARK_VERSIONS:
+            raise ConfigError(f"unknown benchmark version {self.benchmark!r}", expected="one of v1, v2",
+                              fix="pass --benchmark v1 or --benchmark v2")
+        if not self.vocab_interval_s > 0:
+            raise ConfigError(f"vocab_interval_s = {self.vocab_interval_s}", expected="> 0 seconds")
+
+
+@dataclass
+class CacheBuildResult:
+    cache_dir: Path
+    n_scenes: int = 0
+    n_logs: int = 0
+    n_skipped_logs: int = 0
+    failures: list[Failure] = field(default_factory=list)
+    failures_path: Path | None = None
+    elapsed_s: float = 0.0
+    manifest_path: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# metric cache
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _CacheTask:
+    log_path: str
+    maps_root: str | None
+    cache_dir: str
+    version: str
+    map_radius_m: float
+    scene_filter: SceneFilter
+    tokens: tuple[str, ...] | None
+    fail_fast: bool
+
+
+def _cache_log(task: _CacheTask) -> tuple[str, int, list[Failure], float]:
+    """Worker: cache every scene of one log; write its shard. Returns (log, n ok, failures, seconds)."""
+    from pipelines.scenes.logs import read_log
+    from pipelines.scenes.maps import load_map
+
+    t0 = time.perf_counter()
+    log_obj = read_log(task.log_path)
+    windows = scene_windows(log_obj, task.scene_filter)
+    if task.tokens is not None:
+        keep = set(task.tokens)
+        windows = [w for w in windows if w.token in keep]
+    failures: list[Failure] = []
+    item = lambda w: f"{log_obj.name}/{w.token}"  # noqa: E731
+    try:
+        nmap = load_map(task.maps_root, log_obj.map_location)
+    except CddriveError as exc:
+        for w in windows:
+            failures.append(Failure(STAGE, item(w), type(exc).__name__,
+                                    f"scene {w.token}: map {log_obj.map_location!r} unavailable: {exc}"))
+        return log_obj.name, 0, failures, time.perf_counter() - t0
+    cfg = MetricCacheConfig(version=task.version, map_radius_m=task.map_radius_m)
+    contexts = []
+    for w in windows:
+        try:
+            contexts.append(build_context(w, nmap, cfg))
+        except Exception as exc:  # recorded with its reason; the shard keeps the other scenes
+            reason = str(exc) if w.token in str(exc) else f"scene {w.token}: {exc}"
+            failures.append(Failure(STAGE, item(w), type(exc).__name__, reason))
+            if task.fail_fast:
+                return log_obj.name, 0, failures, time.perf_counter() - t0
+    write_shard(task.cache_dir, log_obj.name, contexts)
+    return log_obj.name, len(contexts), failures, time.perf_counter() - t0
+
+
+def _error_of(failure: Failure) -> CddriveError:
+    """A typed error standing for a recorded failure (same class when it is one of ours)."""
+    from pipelines.core import errors as _errors
+    from pipelines.pdm.route import RouteError
+    classes = {c.__name__: c for c in vars(_errors).values() if isinstance(c, type) and issubclass(c, CddriveError)}
+    classes["RouteError"] = RouteError
+    cls = classes.get(failure.error_type, DataFormatError)
+    return cls(failure.reason, fix="fix this scene's input, or run without --fail-fast to record it and go on")
+
+
+def _log_paths(split: Split) -> list[Path]:
+    from pipelines.scenes.logs import list_logs
+    names = split.scene_filter.log_names
+    return list_logs(split.log_dir, names)
+
+
+def _max_scene_tokens(paths: list[Path], scene_filter: SceneFilter) -> dict[str, tuple[str, ...]]:
+    """Per log file, the tokens kept under the filter's max_scenes (logs in sorted order)."""
+    from pipelines.scenes.logs import read_log
+    remaining = scene_filter.max_scenes
+    out: dict[str, tuple[str, ...]] = {}
+    for p in paths:
+        if remaining is not None and remaining <= 0:
+            out[str(p)] = ()
+            continue
+        ws = scene_windows(read_log(p), scene_filter)
+        if remaining is not None:
+            ws = ws[:remaining]
+            remaining -= len(ws)
+        out[str(p)] = tuple(w.token for w in ws)
+    return out
+
+
+def _check_existing(cache_dir: Path, version: str) -> None:
+    if (cache_dir / "manifest.json").is_file():
+        manifest = read_manifest(cache_dir)
+        have = manifest.dims.get("benchmark")
+        if manifest.stage != STAGE or have != version:
+            raise ManifestMismatchError(
+                f"{cache_dir} already holds a {manifest.stage!r} output for benchmark {have!r}",
+                expected=f"an empty directory or a {version} metric cache",
+                fix="choose another --cache-dir (a v1 and a v2 cache cannot share one)")
+
+
+def build_metric_cache(split: Split, maps_root: str | Path | None, cache_dir: str | Path,
+                       config: MetricCacheStageConfig = MetricCacheStageConfig(),
+                       executor: ExecutorConfig = ExecutorConfig(), progress: Progress = NullProgress()
+                       ) -> CacheBuildResult:
+    """Build (or complete) the metric cache of a split.
+
+    Args:
+        split: the resolved split (log folder and scene filter).
+        maps_root: nuPlan maps root (None: $NUPLAN_MAPS_ROOT).
+        cache_dir: output directory (shards/, manifest.json, failures.parquet).
+        config: benchmark version, overwrite, fail_fast.
+    Returns:
+        CacheBuildResult (scene and log counts, failures).
+    Raises:
+        MissingDataError: no logs; ManifestMismatchError: the directory holds another version's cache;
+        the first failure's error when fail_fast.
+    """
+    t_start = time.perf_counter()
+    cache_dir = Path(cache_dir)
+    version = config.benchmark
+    _check_existing(cache_dir, version)
+    paths = _log_paths(split)
+    if not paths:
+        raise EmptySelectionError(f"split {split.name!r} has no logs in {split.log_dir}",
+                                  fix="check --data-root / --data-split")
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    write_cache_manifest(cache_dir, version, config, inputs={"split": split.name, "log_dir": str(split.log_dir)})
+    token_limits = _max_scene_tokens(paths, split.scene_filter) if split.scene_filter.max_scenes else {}
+
+    result = CacheBuildResult(cache_dir=cache_dir)
+    todo: list[_CacheTask] = []
+    done_logs: set[str] = set()
+    for p in paths:
+        log_name = p.stem
+        if not config.overwrite and shard_done(cache_dir, log_name):
+            done_logs.add(log_name)
+            continue
+        todo.append(_CacheTask(str(p), None if maps_root is None else str(maps_root), str(cache_dir), version,
+                               config.map_radius_m, split.scene_filter, token_limits.get(str(p)),
+                               config.fail_fast))
+    result.n_skipped_logs = len(done_logs)
+    old_failures: list[Failure] = []
+    fpath = cache_dir / FAILURES_NAME
+    if fpath.is_file():
+        old_failures = [f for f in read_failures(fpath) if f.item.split("/")[0] in done_logs]
+    failures: list[Failure] = list(old_failures)
+    first_error: BaseException | None = None
+    progress.start(len(todo), f"metric cache {version}")
+    try:
+        for task, outcome in run_tasks(_cache_log, todo, executor):
+            progress.advance(1)
+            if isinstance(outcome, BaseException):
+                failures.append(Failure.from_exception(STAGE, Path(task.log_path).stem, outcome))
+                first_error = first_error or outcome
+            else:
+                _, n_ok, fails, _sec = outcome
+                result.n_scenes += n_ok
+                result.n_logs += 1
+                failures.extend(fails)
+                if fails and first_error is None:
+                    first_error = _error_of(fails[0])
+            if config.fail_fast and first_error is not None:
+                break
+    finally:
+        progress.stop()
+        result.failures = failures
+        result.failures_path = write_failures(fpath, failures)
+        n_total = sum(len(Shard(p)) for p in sorted((cache_dir / "shards").glob("*.scenes.arrow")))
+        result.manifest_path = write_cache_manifest(
+            cache_dir, version, config, inputs={"split": split.name, "log_dir": str(split.log_dir)},
+            counts={"scenes": n_total, "failures": len(failures)})
+        result.elapsed_s = time.perf_counter() - t_start
+    if config.fail_fast and first_error is not None:
+        if isinstance(first_error, CddriveError):
+            raise first_error
+        raise DataFormatError(f"metric caching stopped at the first failure: {failures[-1].item}: "
+                              f"{failures[-1].reason}", fix="fix the input or run without --fail-fast")
+    return result
+
+
+# --------------------------------------------------------------------------------------------------
+# scoring helpers
+# --------------------------------------------------------------------------------------------------
+
+def subscore_columns(sub: Any) -> dict[str, np.ndarray]:
+    """The scorer's SubScores as name -> (K,) float arrays (every array field of shape (K,))."""
+    if dataclasses.is_dataclass(sub):
+        items = [(f.name, getattr(sub, f.name)) for f in dataclasses.fields(sub)]
+    else:
+        items = list(vars(sub).items())
+    out = {}
+    for name, value in items:
+        if value is None or isinstance(value, (str, bytes)):
+            continue
+        arr = np.asarray(value)
+        if arr.ndim == 1 and (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            out[name] = arr.astype(np.float64)
+    return out
+
+
+def load_vocabulary(path: str | Path) -> np.ndarray:
+    """A vocabulary `.npy` of shape (K, n, 3), finite."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingDataError(f"vocabulary {path} does not exist", fix="run `cddrive build-vocab` first")
+    try:
+        vocab = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise DataFormatError(f"{path} is not a plain .npy array: {exc}", expected="(K, n, 3) float") from exc
+    if vocab.ndim != 3 or vocab.shape[-1] != 3 or vocab.shape[0] < 1:
+        raise InvalidTrajectoryError(f"vocabulary {path} has shape {vocab.shape}", expected="(K, n, 3)",
+                                     fix="pass local (x, y, heading) poses, K entries of n poses")
+    if not np.all(np.isfinite(vocab)):
+        bad = np.unique(np.nonzero(~np.isfinite(vocab))[0])[:5]
+        raise InvalidTrajectoryError(f"vocabulary {path} has NaN/inf poses (entries {bad.tolist()} ...)",
+                                     fix="rebuild the vocabulary")
+    return vocab.astype(np.float64)
+
+
+def _finite(token: str, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    for name, arr in cols.items():
+        if not np.all(np.isfinite(arr)):
+            raise DataFormatError(f"scene {token}: the scorer returned non-finite {name}",
+                                  fix="report this scene; its rows are not written")
+    return cols
+
+
+def score_vocabulary(ctx, vocab: np.ndarray, interval_s: float, pdm_cfg) -> tuple[dict, dict | None]:
+    """Targets of one scene: unfiltered sub-scores of every entry, the NAVSIM score (v2: with the human
+    penalty filter on original scenes) and the unfiltered score; and the human's sub-scores.
+
+    Returns:
+        (columns name -> (K,), human columns name -> (1,) or None).
+    """
+    import dataclasses as _dc
+
+    from .scorer import aggregate, apply_human_filter, score_human, score_trajectories
+    raw = score_trajectories(ctx, vocab, interval_s, pdm_cfg, human_filter=False)
+    human = score_human(ctx, pdm_cfg) if ctx.human_future is not None else None
+    cols = subscore_columns(raw)
+    cols["score_unfiltered"] = cols.pop("score")
+    filtered = raw
+    if pdm_cfg.human_penalty_filter and human is not None and ctx.scene_type == SceneType.ORIGINAL:
+        filtered = aggregate(apply_human_filter(_dc.replace(raw, score=None), human), pdm_cfg)
+    cols["score"] = np.asarray(filtered.score, dtype=np.float64)
+    return _finite(ctx.token, cols), (None if human is None else _finite(ctx.token, subscore_columns(human)))
+
+
+@dataclass(frozen=True)
+class _TargetTask:
+    shard: str
+    out_dir: str
+    version: str
+    vocab_path: str
+    interval_s: float
+
+
+def _targets_shard(task: _TargetTask) -> tuple[str, int, list[Failure]]:
+    from .config import get_config
+    pdm_cfg = get_config(task.version)
+    vocab = load_vocabulary(task.vocab_path)
+    shard = Shard(Path(task.shard))
+    log_name = Path(task.shard).name[: -len(".scenes.arrow")]
+    rows: dict[str, list] = {}
+    hrows: dict[str, list] = {}
+    failures = []
+    k = vocab.shape[0]
+    for i in range(len(shard)):
+        token = shard.tokens[i]
+        try:
+            ctx = shard.context(i)
+            cols, human = score_vocabulary(ctx, vocab, task.interval_s, pdm_cfg)
+        except Exception as exc:
+            failures.append(Failure(TARGETS_STAGE, f"{log_name}/{token}", type(exc).__name__,
+                                    str(exc) if token in str(exc) else f"scene {token}: {exc}"))
+            continue
+        rows.setdefault("token", []).extend([token] * k)
+        rows.setdefault("vocab_index", []).extend(range(k))
+        for name, arr in cols.items():
+            rows.setdefault(name, []).extend(arr.tolist())
+        if human is not None:
+            hrows.setdefault("token", []).append(token)
+            for name, arr in human.items():
+                hrows.setdefault(name, []).append(float(arr[0]))
+    out = Path(task.out_dir)
+    _write_parquet(out / TARGETS_DIR / f"{log_name}.parquet", rows, {"token": pa.string(), "vocab_index": pa.int32()})
+    _write_parquet(out / HUMAN_DIR / f"{log_name}.parquet", hrows, {"token": pa.string()})
+    return log_name, len(set(rows.get("token", []))), failures
+
+
+def _write_parquet(path: Path, cols: dict[str, list], types: dict[str, pa.DataType]) -> Path:
+    arrays = {n: pa.array(v, type=types.get(n, pa.float64())) for n, v in cols.items()}
+    table = pa.table(arrays) if arrays else pa.table({n: pa.array([], type=t) for n, t in types.items()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return path
+
+
+@dataclass
+class TargetsResult:
+    out_dir: Path
+    cache: CacheBuildResult
+    n_scenes: int
+    vocab_size: int
+    upper_bound: float
+    mean_subscores: dict[str, float]
+    oracle_subscores: dict[str, float]
+    failures: list[Failure]
+    failures_path: Path | None
+    elapsed_s: float
+    manifest_path: Path | None = None
+
+
+def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | Path, vocab_path: str | Path,
+                  out_dir: str | Path, config: MetricCacheStageConfig = MetricCacheStageConfig(),
+                  executor: ExecutorConfig = ExecutorConfig(), progress: Progress = NullProgress()
+                  ) -> TargetsResult:
+    """Build or reuse the metric cache, then score a vocabulary in every cached scene.
+
+    Args:
+        vocab_path: `.npy` (K, n, 3) local poses sampled every `config.vocab_interval_s`.
+        out_dir: output directory (targets/, human/, summary.json, manifest.json, failures.parquet).
+    Returns:
+        TargetsResult with the vocabulary upper bound and mean sub-scores.
+    """
+    t0 = time.perf_counter()
+    vocab = load_vocabulary(vocab_path)
+    cache = build_metric_cache(split, maps_root, cache_dir, config, executor, progress)
+    store = MetricCacheStore(cache_dir, config.benchmark)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shards = store.shard_paths()
+    tasks = []
+    for sp in shards:
+        log_name = sp.name[: -len(".scenes.arrow")]
+        target = out_dir / TARGETS_DIR / f"{log_name}.parquet"
+        if not config.overwrite and target.is_file() and target.stat().st_mtime >= sp.stat().st_mtime:
+            continue
+        tasks.append(_TargetTask(str(sp), str(out_dir), config.benchmark, str(vocab_path), config.vocab_interval_s))
+    failures: list[Failure] = []
+    progress.start(len(tasks), f"scoring {vocab.shape[0]} entries")
+    try:
+        for task, outcome in run_tasks(_targets_shard, tasks, executor):
+            progress.advance(1)
+            if isinstance(outcome, BaseException):
+                failures.append(Failure.from_exception(TARGETS_STAGE, Path(task.shard).name, outcome))
+            else:
+                failures.extend(outcome[2])
+            if config.fail_fast and failures:
+                break
+    finally:
+        progress.stop()
+    fpath = write_failures(out_dir / FAILURES_NAME, cache.failures + failures)
+    summary = summarize_targets(out_dir)
+    write_json_atomic(out_dir / SUMMARY_NAME, summary)
+    manifest = write_manifest(out_dir, TARGETS_STAGE, config,
+                              inputs={"cache_dir": str(cache_dir), "vocab": str(vocab_path), "split": split.name},
+                              dims={"benchmark": config.benchmark, "K": int(vocab.shape[0]),
+                                    "n": int(vocab.shape[1]), "interval_s": config.vocab_interval_s},
+                              counts={"scenes": summary["n_scenes"], "failures": len(cache.failures + failures)})
+    if config.fail_fast and failures:
+        raise DataFormatError(f"scoring stopped at the first failure: {failures[0].item}: {failures[0].reason}",
+                              fix="fix the input or run without --fail-fast")
+    return TargetsResult(out_dir, cache, summary["n_scenes"], int(vocab.shape[0]), summary["upper_bound"],
+                         summary["mean_subscores"], summary["oracle_subscores"], cache.failures + failures, fpath,
+                         time.perf_counter() - t0, manifest)
+
+
+def read_targets(out_dir: str | Path) -> pa.Table:
+    """All target rows (token, vocab_index, sub-scores, score) of a `cache-metrics` output."""
+    files = sorted((Path(out_dir) / TARGETS_DIR).glob("*.parquet"))
+    if not files:
+        raise MissingDataError(f"no targets under {out_dir}", fix="run `cddrive cache-metrics` first")
+    return pa.concat_tables([pq.read_table(f) for f in files], promote_options="default")
+
+
+def summarize_targets(out_dir: str | Path) -> dict[str, Any]:
+    """Upper bound (mean over scenes of the best entry's score) and mean / oracle sub-scores."""
+    files = sorted((Path(out_dir) / TARGETS_DIR).glob("*.parquet"))
+    tables = [pq.read_table(f) for f in files]
+    tables = [t for t in tables if t.num_rows]
+    if not tables:
+        return {"n_scenes": 0, "upper_bound": float("nan"), "mean_subscores": {}, "oracle_subscores": {}}
+    table = pa.concat_tables(tables, promote_options="default")
+    tokens = np.asarray(table.column("token").to_pylist(), dtype=object)
+    _, inv = np.unique(tokens, return_inverse=True)
+    score = table.column("score").to_numpy()
+    n = int(inv.max()) + 1
+    best = np.full(n, -np.inf)
+    np.maximum.at(best, inv, score)
+    # first entry reaching the best score, per scene
+    is_best = score == best[inv]
+    first_best = np.full(n, -1)
+    rows = np.nonzero(is_best)[0]
+    for r in rows[::-1]:
+        first_best[inv[r]] = r
+    names = [c for c in table.column_names if c not in ("token", "vocab_index")]
+    mean = {c: float(np.mean(table.column(c).to_numpy())) for c in names}
+    oracle = {c: float(np.mean(table.column(c).to_numpy()[first_best])) for c in names}
+    return {"n_scenes": n, "upper_bound": float(best.mean()), "mean_subscores": mean, "oracle_subscores": oracle}
+
+
+# --------------------------------------------------------------------------------------------------
+# cddrive score
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """benchmark: version; interval_s: sampling of the input poses (s); fail_fast: stop at a bad scene."""
+
+    benchmark: str = "v2"
+    interval_s: float = 0.5
+    fail_fast: bool = False
+
+    def __post_init__(self) -> None:
+        if self.benchmark not in BENCHMARK_VERSIONS:
+            raise ConfigError(f"unknown benchmark version {self.benchmark!r}", expected="one of v1, v2",
+                              fix="pass --benchmark v1 or --benchmark v2")
+
+
+@dataclass
+class ScoreResult:
+    out_path: Path
+    n_scenes: int
+    n_rows: int
+    means: dict[str, float]
+    failures: list[Failure]
+    failures_path: Path | None
+    elapsed_s: float
+
+
+def read_trajectories(path: str | Path) -> tuple[dict[str, tuple[list[str], np.ndarray]] | None, np.ndarray | None]:
+    """Trajectories to score: Parquet rows (token, candidate, poses) -> per token (names, (K, n, 3)), or one
+    `.npy` (K, n, 3) applied to every scene -> (None, array)."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingDataError(f"trajectory file {path} does not exist")
+    if path.suffix == ".npy":
+        return None, load_vocabulary(path)
+    table = pq.read_table(path)
+    for col in ("token", "poses"):
+        if col not in table.column_names:
+            raise DataFormatError(f"{path} has columns {table.column_names}",
+                                  expected="token, candidate, poses (flat n*3 or list of [x, y, heading])")
+    tokens = table.column("token").to_pylist()
+    cands = table.column("candidate").to_pylist() if "candidate" in table.column_names else \
+        [str(i) for i in range(len(tokens))]
+    poses = table.column("poses").to_pylist()
+    per: dict[str, tuple[list[str], list[np.ndarray]]] = {}
+    for t, c, p in zip(tokens, cands, poses):
+        arr = np.asarray(p, dtype=np.float64)
+        if arr.ndim == 1:
+            if arr.size % 3:
+                raise InvalidTrajectoryError(f"candidate {c!r} of scene {t} has {arr.size} values",
+                                             expected="a multiple of 3 (x, y, heading)")
+            arr = arr.reshape(-1, 3)
+        per.setdefault(str(t), ([], []))
+        per[str(t)][0].append(str(c))
+        per[str(t)][1].append(arr)
+    out = {}
+    for t, (names, arrs) in per.items():
+        lens = {a.shape for a in arrs}
+        if len(lens) != 1:
+            raise InvalidTrajectoryError(f"scene {t} has candidates of shapes {sorted(lens)}",
+                                         expected="the same number of poses for every candidate of a scene")
+        out[t] = (names, np.stack(arrs))
+    return out, None
+
+
+def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path, traj_path: str | Path,
+               out_path: str | Path, config: ScoreConfig = ScoreConfig(),
+               executor: ExecutorConfig = ExecutorConfig(), progress: Progress = NullProgress()) -> ScoreResult:
+    """Score trajectories on a split's scenes (building the metric cache where missing).
+
+    Returns:
+        ScoreResult; the Parquet at `out_path` has token, candidate and one column per sub-score + score.
+    """
+    t0 = time.perf_counter()
+    from .config import get_config
+    from .scorer import score_trajectories
+    per_token, shared = read_trajectories(traj_path)
+    stage_cfg = MetricCacheStageConfig(benchmark=config.benchmark, fail_fast=config.fail_fast)
+    cache = build_metric_cache(split, maps_root, cache_dir, stage_cfg, executor, progress)
+    store = MetricCacheStore(cache_dir, config.benchmark)
+    pdm_cfg = get_config(config.benchmark)
+    tokens = store.tokens() if per_token is None else [t for t in per_token if t in store]
+    failures = list(cache.failures)
+    if per_token is not None:
+        for t in per_token:
+            if t not in store:
+                failures.append(Failure(SCORE_STAGE, t, "MissingDataError",
+                                        f"scene {t} is not a cached scene of split {split.name}"))
+    if not tokens:
+        raise EmptySelectionError(f"no scene of {traj_path} is in split {split.name}",
+                                  fix="score on the split the trajectories were made for")
+    cols: dict[str, list] = {"token": [], "candidate": []}
+    progress.start(len(tokens), "scoring")
+    try:
+        for t in tokens:
+            ctx = store.load(t)
+            names, poses = (per_token[t] if per_token is not None
+                            else ([str(i) for i in range(len(shared))], shared))
+            try:
+                sub = subscore_columns(score_trajectories(ctx, poses, config.interval_s, pdm_cfg))
+                for name, arr in sub.items():
+                    if not np.all(np.isfinite(arr)):
+                        raise DataFormatError(f"scene {t}: non-finite {name} from the scorer")
+            except CddriveError as exc:
+                failures.append(Failure.from_exception(SCORE_STAGE, t, exc))
+                if config.fail_fast:
+                    raise
+                continue
+            finally:
+                progress.advance(1)
+            cols["token"].extend([t] * len(names))
+            cols["candidate"].extend(names)
+            for name, arr in sub.items():
+                cols.setdefault(name, []).extend(arr.tolist())
+    finally:
+        progress.stop()
+    out_path = Path(out_path)
+    _write_parquet(out_path, cols, {"token": pa.string(), "candidate": pa.string()})
+    fpath = write_failures(out_path.with_name(out_path.stem + ".failures.parquet"), failures)
+    means = {n: float(np.mean(v)) for n, v in cols.items() if n not in ("token", "candidate") and v}
+    write_json_atomic(out_path.with_name(out_path.stem + ".summary.json"),
+                      {"n_scenes": len(set(cols["token"])), "n_rows": len(cols["token"]), "means": means,
+                       "benchmark": config.benchmark})
+    return ScoreResult(out_path, len(set(cols["token"])), len(cols["token"]), means, failures, fpath,
+                       time.perf_counter() - t0)

@@ -1,0 +1,79 @@
+"""Parity of our metric cache with NAVSIM's own MetricCacheProcessor (v2, main @ 0a380a9) on the fixture.
+
+Needs `navsim` and `nuplan` importable (e.g. the reference environment /work/ref/venv); skipped otherwise.
+Run with `-m navsim`. Compares, per scene: route lanes, centerline, drivable map (tokens, types), the 10 Hz
+observation (tokens and boxes per step), red lights per step and the PDM-Closed poses.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import stat
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.navsim
+
+LOG_NAME = "2021.09.07.00.00.00_veh-99_00001_00020"
+
+
+@pytest.fixture(scope="module")
+def navsim_env(fixture_root, tmp_path_factory):
+    maps = fixture_root / "maps"
+    if not os.stat(maps).st_mode & stat.S_IWUSR:  # GPKGMapsDB writes .maplocks into the root
+        copy = tmp_path_factory.mktemp("maps") / "maps"
+        shutil.copytree(maps, copy)
+        maps = copy
+    os.environ["NUPLAN_MAPS_ROOT"] = str(maps)
+    pytest.importorskip("navsim")
+    pytest.importorskip("nuplan")
+    return maps
+
+
+def _navsim_caches(fixture_root):
+    from navsim.common.dataclasses import Scene, SensorConfig
+    from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
+    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
+    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+
+    frames = pickle.load(open(fixture_root / "navsim_logs" / "mini" / f"{LOG_NAME}.pkl", "rb"))
+    proc = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
+    out = {}
+    for start in range(0, len(frames) - 14 + 1):
+        scene = Scene.from_scene_dict_list(frames[start:start + 14], None, num_history_frames=4,
+                                           num_future_frames=10, sensor_config=SensorConfig.build_no_sensors())
+        scenario = NavSimScenario(scene, map_root=os.environ["NUPLAN_MAPS_ROOT"], map_version="nuplan-maps-v1.0")
+        out[scenario.token] = proc.compute_metric_cache(scenario)
+    return out
+
+
+def test_metric_cache_parity_v2(navsim_env, fixture_root):
+    from pipelines.pdm.cache import MetricCacheConfig, build_context
+    from pipelines.scenes.filters import SceneFilter, scene_windows
+    from pipelines.scenes.logs import read_log
+    from pipelines.scenes.maps import load_map
+
+    ref = _navsim_caches(fixture_root)
+    log = read_log(fixture_root / "navsim_logs" / "mini" / f"{LOG_NAME}.pkl")
+    nmap = load_map(navsim_env, log.map_location)
+    for w in scene_windows(log, SceneFilter(frame_interval=1)):
+        mc = ref[w.token]
+        ctx = build_context(w, nmap, MetricCacheConfig("v2"))
+        assert list(ctx.route_lane_ids) == list(mc.route_lane_ids)
+        np.testing.assert_allclose(ctx.centerline[:, :2], mc.centerline._states_se2_array[:, :2], atol=1e-9)
+        assert list(ctx.map_tokens) == list(mc.drivable_area_map.tokens)
+        assert [int(t) for t in ctx.map_types] == [int(t.value) for t in mc.drivable_area_map.map_types]
+        poses = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading]
+                          for s in mc.trajectory.get_sampled_trajectory()])
+        np.testing.assert_allclose(ctx.pdm_closed_poses, poses, atol=1e-6)
+        tokens = ctx.track_tokens[ctx.obj_track]
+        for k, det in enumerate(mc.observation.detections_tracks):
+            objs = det.tracked_objects.tracked_objects
+            mine = ctx.obj_step == k
+            assert list(tokens[mine]) == [o.track_token for o in objs]
+            ref_boxes = np.array([[o.center.x, o.center.y, o.center.heading] for o in objs]).reshape(-1, 3)
+            np.testing.assert_allclose(ctx.obj_box[mine, :3], ref_boxes, atol=1e-6)
+            red = [t for t in mc.observation[k].tokens if t.startswith("red_light")]
+            assert [f"red_light_{i}" for i in ctx.red_lane_connector[ctx.red_step == k]] == red

@@ -1,0 +1,100 @@
+"""Stages: metric cache build (sharded, resumable, failures recorded), vocabulary targets, `score`."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipelines.core.errors import ManifestMismatchError, MissingMapError
+from pipelines.core.executors import ExecutorConfig
+from pipelines.core.failures import read_failures
+from pipelines.pdm import stages, store
+from pipelines.scenes.filters import SceneFilter, Split
+
+SERIAL = ExecutorConfig(kind="serial")
+TOKENS = ("3117be3416acbba3", "a6cf070c240e020b")
+
+
+@pytest.fixture
+def split(fixture_root, tmp_path):
+    logs = tmp_path / "navsim_logs" / "mini"
+    logs.mkdir(parents=True)
+    for p in (fixture_root / "navsim_logs" / "mini").glob("*.pkl"):
+        shutil.copy(p, logs / p.name)
+    return Split("mini", "mini", logs, SceneFilter(frame_interval=1, tokens=TOKENS), "test")
+
+
+def test_build_resume_and_version_guard(split, fixture_root, tmp_path):
+    cache = tmp_path / "cache"
+    res = stages.build_metric_cache(split, fixture_root / "maps", cache, stages.MetricCacheStageConfig("v2"), SERIAL)
+    assert res.n_scenes == 2 and res.n_logs == 1 and not res.failures
+    s = store.MetricCacheStore(cache, "v2")
+    assert sorted(s.tokens()) == sorted(TOKENS)
+    mtime = store.shard_path(cache, split.log_dir.glob("*.pkl").__next__().stem).stat().st_mtime_ns
+    again = stages.build_metric_cache(split, fixture_root / "maps", cache, stages.MetricCacheStageConfig("v2"), SERIAL)
+    assert again.n_skipped_logs == 1 and again.n_scenes == 0
+    assert store.shard_path(cache, next(split.log_dir.glob("*.pkl")).stem).stat().st_mtime_ns == mtime
+    with pytest.raises(ManifestMismatchError):
+        stages.build_metric_cache(split, fixture_root / "maps", cache, stages.MetricCacheStageConfig("v1"), SERIAL)
+
+
+def test_missing_map_is_recorded_per_scene(split, tmp_path):
+    empty_maps = tmp_path / "no_maps"
+    empty_maps.mkdir()
+    cache = tmp_path / "cache"
+    res = stages.build_metric_cache(split, empty_maps, cache, stages.MetricCacheStageConfig("v2"), SERIAL)
+    assert res.n_scenes == 0 and len(res.failures) == 2
+    fails = read_failures(cache / "failures.parquet")
+    assert {f.item.split("/")[1] for f in fails} == set(TOKENS)
+    assert all(f.error_type == "MissingMapError" and f.item.split("/")[1] in f.reason for f in fails)
+    with pytest.raises(MissingMapError):
+        stages.build_metric_cache(split, empty_maps, tmp_path / "c2",
+                                  stages.MetricCacheStageConfig("v2", fail_fast=True), SERIAL)
+
+
+def test_cache_metrics_targets_and_upper_bound(split, fixture_root, tmp_path):
+    t = np.arange(1, 9) * 0.5
+    vocab = np.stack([np.stack([v * t, np.zeros(8), np.zeros(8)], axis=-1) for v in (0.0, 5.0, 10.0)])
+    vpath = tmp_path / "vocab.npy"
+    np.save(vpath, vocab)
+    out = tmp_path / "targets"
+    res = stages.cache_metrics(split, fixture_root / "maps", tmp_path / "cache", vpath, out,
+                               stages.MetricCacheStageConfig("v2"), SERIAL)
+    table = stages.read_targets(out)
+    assert table.num_rows == 2 * 3
+    cols = set(table.column_names)
+    assert {"token", "vocab_index", "no_at_fault_collisions", "traffic_light_compliance", "progress_m", "score",
+            "score_unfiltered", "lane_keeping", "history_comfort"} <= cols
+    score = np.asarray(table.column("score"))
+    assert np.all(np.isfinite(score)) and np.all((0 <= score) & (score <= 1))
+    best = {}
+    for tok, s in zip(table.column("token").to_pylist(), score):
+        best[tok] = max(best.get(tok, -1), s)
+    assert res.upper_bound == pytest.approx(np.mean(list(best.values())))
+    human = pa.concat_tables([pq.read_table(p) for p in (out / "human").glob("*.parquet")])
+    assert sorted(human.column("token").to_pylist()) == sorted(TOKENS)
+    # staying still scores below driving at 10 m/s (EP)
+    rows = table.to_pylist()
+    by = {(r["token"], r["vocab_index"]): r for r in rows}
+    assert by[(TOKENS[0], 0)]["ego_progress"] < by[(TOKENS[0], 2)]["ego_progress"]
+
+
+def test_score_file_npy_and_parquet(split, fixture_root, tmp_path):
+    t = np.arange(1, 9) * 0.5
+    traj = np.stack([np.stack([10 * t, np.zeros(8), np.zeros(8)], axis=-1)])
+    np.save(tmp_path / "cv.npy", traj)
+    cfg = stages.ScoreConfig("v2")
+    res = stages.score_file(split, fixture_root / "maps", tmp_path / "cache", tmp_path / "cv.npy",
+                            tmp_path / "scores.parquet", cfg, SERIAL)
+    assert res.n_scenes == 2 and res.n_rows == 2 and 0 < res.means["score"] <= 1
+    rows = pa.table({"token": [TOKENS[0], TOKENS[0], "unknowntoken0000"], "candidate": ["a", "b", "c"],
+                     "poses": [traj[0].ravel().tolist(), (traj[0] * 0).ravel().tolist(), traj[0].ravel().tolist()]})
+    pq.write_table(rows, tmp_path / "in.parquet")
+    res2 = stages.score_file(split, fixture_root / "maps", tmp_path / "cache", tmp_path / "in.parquet",
+                             tmp_path / "scores2.parquet", cfg, SERIAL)
+    assert res2.n_rows == 2 and any("unknowntoken0000" in f.item for f in res2.failures)
+    out = pq.read_table(tmp_path / "scores2.parquet").to_pylist()
+    assert [r["candidate"] for r in out] == ["a", "b"]
