@@ -205,7 +205,7 @@ def first_nonfinite_row(*arrays: np.ndarray) -> tuple[int, str] | None:
     best: tuple[int, str] | None = None
     for name, arr in zip(names, arrays):
         arr = np.asarray(arr, dtype=np.float64)
-        ok = np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
+        ok = np.isfinite(arr.reshape(arr.shape[0], int(np.prod(arr.shape[1:])))).all(axis=1)
         if not ok.all():
             row = int(np.flatnonzero(~ok)[0])
             if best is None or row < best[0]:
@@ -224,7 +224,8 @@ def nonfinite_rows(future: np.ndarray, history: np.ndarray, velocity: np.ndarray
     """
     checks = [("future poses", future), ("history poses", history), ("velocity", velocity),
               ("acceleration", acceleration)]
-    oks = [np.isfinite(np.asarray(a, dtype=np.float64).reshape(len(a), -1)).all(axis=1) for _, a in checks]
+    oks = [np.isfinite(np.asarray(a, dtype=np.float64).reshape(len(a), int(np.prod(np.shape(a)[1:])))).all(axis=1)
+           for _, a in checks]
     bad = ~np.logical_and.reduce(oks)
     reasons = [", ".join(name for (name, _), ok in zip(checks, oks) if not ok[row]) for row in np.flatnonzero(bad)]
     return bad, reasons
