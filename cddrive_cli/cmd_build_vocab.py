@@ -41,6 +41,11 @@ def build_vocab(
         result = run_evaluate_vocab(trajectories, evaluate, out_dir, draw_png=cfg.draw_png)
     else:
         result = run_build_vocab(trajectories, out_dir, cfg, progress=RichProgress(unit="steps"))
+    render_build_vocab(result, cfg)
+
+
+def render_build_vocab(result, cfg: BuildVocabConfig) -> None:
+    """Print the coverage tables and output paths of a build-vocab run (shared with `cddrive pipeline`)."""
     head = f"K={result.vocabulary.K} entries, {result.n_trajectories} expert trajectories"
     f3 = lambda v: f"{v:.3f}"  # noqa: E731
     render_table(f"min-ADE to the nearest entry (m), {head}", ["group", "n", "mean", "p50", "p90", "p99", "entries"],

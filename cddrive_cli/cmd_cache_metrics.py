@@ -49,10 +49,16 @@ def cache_metrics_cmd(
     result = cache_metrics(resolved, paths.maps_root, cache_dir, vocab, out_dir, cfg,
                            executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
                            progress=RichProgress(unit="logs"))
+    render_targets(result, resolved.name, cfg.benchmark)
+
+
+def render_targets(result, split_name: str, benchmark: str) -> None:
+    """Print the vocabulary upper-bound table of a cache-metrics run (shared with `cddrive pipeline`)."""
     rows = [(name, result.oracle_subscores.get(name, float("nan")), mean)
             for name, mean in result.mean_subscores.items()]
-    render_table(f"vocabulary of {result.vocab_size} on {resolved.name} ({cfg.benchmark}), {result.n_scenes} scenes",
-                 ["sub-score", "best entry (oracle)", "mean over entries"], rows)
+    render_table(f"vocabulary of {result.vocab_size} on {split_name} ({benchmark}), {result.n_scenes} scenes",
+                 ["sub-score", "best entry (oracle)", "mean over entries"], rows,
+                 csv_path=result.out_dir / "upper_bound.csv", markdown_path=result.out_dir / "upper_bound.md")
     out.print(f"upper bound (mean over scenes of the best entry's score): {result.upper_bound:.4f}")
     out.print(f"metric cache: {result.cache.n_scenes} scenes built, {result.cache.n_skipped_logs} logs reused "
               f"({result.cache.elapsed_s:.1f} s); total {result.elapsed_s:.1f} s")

@@ -70,7 +70,8 @@ def handle_errors(fn: F) -> F:
             err.print(f"[bold red]error[/]: {type(exc).__name__}: {exc}", highlight=False)
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
-            err.print("[yellow]interrupted[/]: finished shards are kept; rerun the same command to resume")
+            err.print("[yellow]interrupted[/]: no half-written output was left; sharded stages "
+                      "(synth, cache-metrics) resume when rerun")
             raise typer.Exit(code=130) from None
 
     return wrapper  # type: ignore[return-value]
