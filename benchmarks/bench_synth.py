@@ -1,0 +1,138 @@
+"""Benchmark: `cddrive synth` throughput (default 200 logs x 40 frames with LiDAR, 2 workers; target < 3 min).
+
+Baseline measured in the same run: the LiDAR ray caster against a naive per-ray Python caster (same
+geometry, same sweeps, noise off), so the vectorised caster's gain is shown next to the whole-stage figure.
+Usage: python benchmarks/bench_synth.py [--logs 200] [--frames 40] [--workers 2] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipelines.core.executors import ExecutorConfig  # noqa: E402
+from pipelines.core.geometry import global_to_local  # noqa: E402
+from pipelines.synth.lidar import LidarConfig, cast_sweep  # noqa: E402
+from pipelines.synth.stage import SynthConfig, generate_world, network_for  # noqa: E402
+from pipelines.synth.world import WorldConfig, simulate_log  # noqa: E402
+
+
+def naive_sweep(boxes: np.ndarray, kerbs: np.ndarray, cfg: LidarConfig) -> int:
+    """Per-ray Python ray caster (ground, sidewalk, kerb faces, box sides/tops); returns the hit count."""
+    n = 0
+    ox, oz = cfg.sensor_x_m, cfg.sensor_z_m
+    els = np.deg2rad(np.linspace(cfg.min_elevation_deg, cfg.max_elevation_deg, cfg.n_rings))
+    for ia in range(cfg.n_azimuths):
+        az = -math.pi + 2 * math.pi * ia / cfg.n_azimuths
+        dx, dy = math.cos(az), math.sin(az)
+        tk = math.inf
+        for (p, q) in kerbs:
+            px, py, ex, ey = p[0] - ox, p[1], q[0] - p[0], q[1] - p[1]
+            den = dx * ey - dy * ex
+            if abs(den) < 1e-9:
+                continue
+            t, u = (px * ey - py * ex) / den, (px * dy - py * dx) / den
+            if t > 0.3 and 0 <= u <= 1:
+                tk = min(tk, t)
+        for el in els:
+            te = math.tan(el)
+            best = math.inf
+            for b in boxes:
+                c, s = math.cos(b[6]), math.sin(b[6])
+                cx, cy = b[0] - ox, b[1]
+                lx, ly = -(c * cx + s * cy), -(-s * cx + c * cy)
+                ddx, ddy = dx * c + dy * s, -dx * s + dy * c
+                t0, t1 = -math.inf, math.inf
+                for o, d, h in ((lx, ddx, b[3] / 2), (ly, ddy, b[4] / 2)):
+                    if abs(d) < 1e-12:
+                        if abs(o) > h:
+                            t0, t1 = math.inf, -math.inf
+                        continue
+                    a1, a2 = (-h - o) / d, (h - o) / d
+                    t0, t1 = max(t0, min(a1, a2)), min(t1, max(a1, a2))
+                if t1 <= max(t0, 0):
+                    continue
+                t0 = max(t0, 0)
+                z = oz + t0 * te
+                zb, zt = b[2] - b[5] / 2, b[2] + b[5] / 2
+                if zb <= z <= zt:
+                    best = min(best, t0)
+                elif z > zt and te != 0:
+                    tt = (zt - oz) / te
+                    if t0 <= tt <= t1:
+                        best = min(best, tt)
+            tg = oz / -te if te < 0 else math.inf
+            if te < 0 and tk < math.inf and 0 <= oz + tk * te <= cfg.kerb_height_m:
+                tg = tk
+            elif tg > tk and te < 0:
+                tg = (oz - cfg.kerb_height_m) / -te
+            th = min(tg, best)
+            x, y = ox + th * dx, th * dy
+            if 0.5 < th < cfg.max_range_m and not (-1.127 < x < 4.049 and abs(y) < 1.1485):
+                n += 1
+    return n
+
+
+def lidar_baseline(n_sweeps: int = 2) -> tuple[float, float, int, int]:
+    cfg = SynthConfig()
+    net = network_for("us-nv-las-vegas-strip", cfg.seed, cfg.network)
+    wcfg = dataclasses.replace(cfg.world_config(), frames_per_log=n_sweeps, lidar=False)
+    sim = simulate_log(net, wcfg, np.random.default_rng([0, 0]))
+    lcfg = dataclasses.replace(wcfg.lidar_config, range_noise_m=0.0)
+    scenes = []
+    for f in range(n_sweeps):
+        x, y, yaw = sim.ego[sim.frame_steps[f], :3]
+        objs = sim.frames_objects[f]
+        loc = global_to_local(np.concatenate([objs["xy"], objs["yaw"][:, None]], 1), np.array([x, y, yaw]))
+        keep = np.hypot(loc[:, 0], loc[:, 1]) < 60
+        size = objs["size"][keep]
+        boxes = np.concatenate([loc[keep, :2], size[:, 2:3] / 2, size, loc[keep, 2:3]], 1)
+        k = net.kerbs
+        near = np.hypot(k[:, 0, 0] - x, k[:, 0, 1] - y) < 75
+        kl = global_to_local(np.concatenate([k[near].reshape(-1, 2), np.zeros((2 * near.sum(), 1))], 1),
+                             np.array([x, y, yaw]))[:, :2].reshape(-1, 2, 2)
+        scenes.append((boxes, np.asarray(objs["name"][keep], dtype=str), kl))
+    t = time.perf_counter()
+    vec = [cast_sweep(b, n, k, lcfg, np.random.default_rng(0)).shape[1] for b, n, k in scenes]
+    t_vec = (time.perf_counter() - t) / n_sweeps
+    t = time.perf_counter()
+    naive = [naive_sweep(b, k, lcfg) for b, _, k in scenes]
+    t_naive = (time.perf_counter() - t) / n_sweeps
+    return t_vec, t_naive, int(np.sum(vec)), int(np.sum(naive))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--logs", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench_synth_")) / "root"
+    cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames)
+    t0 = time.perf_counter()
+    summary = generate_world(cfg, out, ExecutorConfig(workers=args.workers), overwrite=True)
+    wall = time.perf_counter() - t0
+    c = summary["counts"]
+    size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
+    print(f"synth: {c['logs']} logs x {args.frames} frames, lidar on, {args.workers} workers: {wall:.1f} s "
+          f"({c['logs'] / wall:.2f} logs/s, {c['frames'] / wall:.1f} frames/s, {c['points'] / c['frames']:.0f} "
+          f"points/sweep, {size_mb:.0f} MB written); target < 180 s for 200 x 40 on 2 cores")
+    t_vec, t_naive, n_vec, n_naive = lidar_baseline()
+    print(f"lidar caster: vectorised {t_vec * 1e3:.1f} ms/sweep vs naive per-ray Python {t_naive * 1e3:.0f} ms/sweep "
+          f"({t_naive / t_vec:.0f}x; points {n_vec} vs {n_naive})")
+    if args.out is None:
+        shutil.rmtree(out.parent, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,417 @@
+"""The expert ego driver of the synthetic world.
+
+What it computes: one 10 Hz step of a rule-based driver on a kinematic bicycle (rear-axle reference,
+nuPlan Pacifica wheelbase 3.089 m). Lateral: pure pursuit on a reference path (the planned lanes and
+connectors, with smooth quintic lateral-offset ramps for lane changes and for overtaking through the
+oncoming lane), steering angle and rate bounded. Longitudinal: the IDM towards the nearest object in
+the ego's corridor (geometric, so parked cars, cones, crossing pedestrians and merging cars all count),
+towards stop lines of red lights / occupied junctions / occupied crosswalks, and a curve-speed limit
+(lateral acceleration bound), then acceleration and jerk bounds. It follows a route, obeys lights (only
+enters a lit connector if it can clear it before the light turns red), keeps distance, changes lanes
+to reach its turn or to pass a blocked lane, and overtakes a blocked single lane when the oncoming lane
+is free. Units: metres, seconds, radians; city UTM frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .roads import RoadNetwork
+from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, IDMParams, LanePath, Occupancy,
+                      exit_blocked, idm_accel, time_to_cover)
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Driving parameters (units in names)."""
+
+    max_accel_mps2: float = 2.0
+    max_decel_mps2: float = 3.0
+    emergency_decel_mps2: float = 4.0
+    max_jerk_mps3: float = 2.5
+    emergency_jerk_mps3: float = 5.0
+    max_lateral_accel_mps2: float = 1.8
+    max_steer_rad: float = 0.6
+    max_steer_rate_radps: float = 0.35
+    lookahead_min_m: float = 5.0
+    lookahead_gain_s: float = 0.7
+    stop_margin_m: float = 1.0
+    clear_margin_s: float = 1.0
+    plan_horizon_m: float = 160.0
+    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.5, comfort_decel_mps2=2.0)
+    stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.5, comfort_decel_mps2=2.0)
+    turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
+    static_extra_gap_m: float = 5.0
+    soft_stop_s: float = 0.8
+
+
+def smoothstep5(u: np.ndarray) -> np.ndarray:
+    """Quintic 0->1 ramp with zero first and second derivatives at both ends; u clipped to [0, 1]."""
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+class Ego:
+    """The expert ego: state, plan (lane fids) and reference path."""
+
+    def __init__(self, net: RoadNetwork, start_fid: int, start_s: float, v: float, cfg: ExpertConfig,
+                 rng: np.random.Generator):
+        self.net, self.cfg, self.rng = net, cfg, rng
+        self.desired_out: dict[int, int] = {}
+        self.plan = [start_fid]
+        self._extend_plan()
+        self.path = LanePath(net, self.plan).arrays()
+        x, y, h = self.path.pose_at(start_s)
+        self.x, self.y, self.yaw, self.v, self.a, self.steer = x, y, h, v, 0.0, 0.0
+        self.yaw_rate = 0.0
+        self.s = start_s
+        self.offset_base = 0.0
+        self.ramps: list[tuple[float, float, float]] = []
+        self.committed: set[int] = set()
+        self.maneuver = ""            # "", "lane_change", "overtake"
+        self.maneuver_end_s = 0.0
+        self.lane_fid = start_fid
+        self.ref_heading = h
+
+    # ------------------------------------------------------------------ planning
+    def _choose_out(self, rb_fid: int, from_lane: int | None = None) -> int:
+        net = self.net
+        outs: dict[int, str] = {}
+        lanes = [from_lane] if from_lane is not None else net.roadblocks[rb_fid].lane_fids
+        for lf in lanes:
+            for c in net.lanes[lf].successors:
+                outs[net.lanes[net.lanes[c].successors[0]].group_fid] = net.lanes[c].turn
+        keys = sorted(outs)
+        w = np.array([self.cfg.turn_weights[("straight", "left", "right").index(outs[k])] for k in keys])
+        return keys[int(self.rng.choice(len(keys), p=w / w.sum()))]
+
+    def _extend_plan(self) -> None:
+        net = self.net
+        total = sum(net.lanes[f].length for f in self.plan)
+        while total < self.cfg.plan_horizon_m + 60.0:
+            last = net.lanes[self.plan[-1]]
+            if last.kind == "connector":
+                nxt = last.successors[0]
+            else:
+                rb = last.group_fid
+                if rb not in self.desired_out:
+                    self.desired_out[rb] = self._choose_out(rb)
+                want = self.desired_out[rb]
+                options = [c for c in last.successors if net.lanes[net.lanes[c].successors[0]].group_fid == want]
+                if not options:  # reachable only after a lane change; plan the lane's own choice for now
+                    options = sorted(last.successors)
+                nxt = options[0]
+            self.plan.append(nxt)
+            total += net.lanes[nxt].length
+
+    def _rebuild(self, plan: list[int]) -> None:
+        self.plan = list(plan)
+        self._extend_plan()
+        self.path = LanePath(self.net, self.plan).arrays()
+
+    def offset(self, s: np.ndarray) -> np.ndarray:
+        """(...) lateral offset of the reference at path arc length s."""
+        s = np.asarray(s, dtype=np.float64)
+        d = np.full(s.shape, self.offset_base)
+        for s0, s1, dd in self.ramps:
+            d = d + dd * smoothstep5((s - s0) / max(s1 - s0, 1e-6))
+        return d
+
+    def _trim(self) -> None:
+        """Drop lanes far behind and extend the plan ahead; keeps the ego's path coordinate consistent."""
+        if self.ramps and not self.ramps_active():
+            self.offset_base = self.offset_base + sum(dd for _, _, dd in self.ramps)
+            self.ramps = []
+        k, _, _ = self.path.lane_at(self.s)
+        if k >= 2 and not self.ramps_active():
+            shift = self.path.starts[k]
+            self.plan = self.plan[k:]
+            self.s -= shift
+            self.maneuver_end_s -= shift
+            self._rebuild(self.plan)
+        elif self.path.length - self.s < self.cfg.plan_horizon_m:
+            for f in self.plan[len(self.path.fids):]:
+                self.path.append(f)
+            self._extend_plan()
+            for f in self.plan[len(self.path.fids):]:
+                self.path.append(f)
+            self.path.arrays()
+
+    def ramps_active(self) -> bool:
+        return bool(self.ramps) and any(self.s < s1 + 1.0 for _, s1, _ in self.ramps)
+
+    # ------------------------------------------------------------------ perception helpers
+    def corridor_leader(self, objs: dict[str, np.ndarray], horizon_m: float = 70.0
+                        ) -> tuple[float, float, int, bool]:
+        """Nearest object in the ego's corridor along the (offset) reference.
+
+        Args:
+            objs: arrays over N objects: xy (N, 2), yaw (N,), size (N, 3), vxy (N, 2), static (N,) bool,
+                ident (N,) int.
+        Returns:
+            (bumper gap m, speed along the path m/s, object index or -1, object is static).
+        """
+        if len(objs["yaw"]) == 0:
+            return np.inf, 0.0, -1, False
+        near = np.nonzero(np.hypot(objs["xy"][:, 0] - self.x, objs["xy"][:, 1] - self.y) < horizon_m + 15.0)[0]
+        if len(near) == 0:
+            return np.inf, 0.0, -1, False
+        sub = {k: v[near] for k, v in objs.items()}
+        gap, vl, i, st = self._corridor(sub, horizon_m)
+        return gap, vl, (int(near[i]) if i >= 0 else -1), st
+
+    def _corridor(self, objs: dict[str, np.ndarray], horizon_m: float) -> tuple[float, float, int, bool]:
+        p = self.path
+        lo = int(np.searchsorted(p.s, self.s))
+        hi = int(np.searchsorted(p.s, self.s + horizon_m))
+        idx = np.arange(lo, max(hi, lo + 2), 2)
+        idx = idx[idx < len(p.s)]
+        off = self.offset(p.s[idx])
+        h = p.heading[idx]
+        pts = p.xy[idx] + off[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # (M, 2)
+        best = (np.inf, 0.0, -1, False)
+        for xy, shift_t in ((objs["xy"], 0.0), (objs["xy"] + 1.5 * objs["vxy"], 1.5)):
+            d = np.linalg.norm(xy[:, None, :] - pts[None, :, :], axis=-1)  # (N, M)
+            j = np.argmin(d, axis=1)
+            dmin = d[np.arange(len(j)), j]
+            rel = objs["yaw"] - h[j]
+            l, w = objs["size"][:, 0], objs["size"][:, 1]
+            lat_ext = 0.5 * (np.abs(l * np.sin(rel)) + np.abs(w * np.cos(rel)))
+            lon_ext = 0.5 * (np.abs(l * np.cos(rel)) + np.abs(w * np.sin(rel)))
+            inside = dmin < 0.5 * EGO_WIDTH_M + lat_ext + 0.35
+            s_obj = p.s[idx][j]
+            ahead = s_obj > self.s + 0.5
+            gap = s_obj - self.s - EGO_FRONT_M - lon_ext
+            if shift_t > 0:  # prediction: only people and slow movers stepping into the corridor
+                inside &= objs["is_ped"]
+            ok = inside & ahead
+            if np.any(ok):
+                i = int(np.argmin(np.where(ok, gap, np.inf)))
+                if gap[i] < best[0]:
+                    vlon = float(objs["vxy"][i] @ np.array([np.cos(h[j[i]]), np.sin(h[j[i]])]))
+                    if shift_t > 0:
+                        vlon = 0.0
+                    best = (float(gap[i]), vlon, i, bool(objs["static"][i]))
+        return best
+
+    # ------------------------------------------------------------------ one step
+    def step(self, t: float, dt: float, objs: dict[str, np.ndarray], occ: Occupancy,
+             junction_busy: dict[int, set[int]], crosswalk_busy: set[int], decide: bool) -> None:
+        cfg, net, p = self.cfg, self.net, self.path
+        # --- where am I
+        self.s, _ = p.project(np.array([self.x, self.y]), self.s)
+        k, lane_fid, s_in = p.lane_at(self.s)
+        self.lane_fid = lane_fid
+        lane = net.lanes[lane_fid]
+        self.ref_heading = p.pose_at(self.s)[2]
+        gap, v_lead, lead_i, lead_static = self.corridor_leader(objs)
+
+        if decide and not self.ramps_active():
+            self.maneuver = ""
+            self._maybe_change_lane(lane_fid, s_in, k, gap, lead_i, lead_static, objs, occ)
+            p = self.path
+            k, lane_fid, s_in = p.lane_at(self.s)
+            lane = net.lanes[lane_fid]
+            gap, v_lead, lead_i, lead_static = self.corridor_leader(objs)
+
+        # --- longitudinal
+        v0 = float(p.speed[min(int(np.searchsorted(p.s, self.s)), len(p.s) - 1)])
+        # static obstacles: stop well back, so that there is room to steer around them
+        acc = float(idm_accel(self.v, v0, gap - (cfg.static_extra_gap_m if lead_static else 0.0), v_lead, cfg.idm))
+        stop_gap = self._stop_gap(t, k, junction_busy, crosswalk_busy, occ)
+        if stop_gap < np.inf:
+            acc = min(acc, float(idm_accel(self.v, v0, stop_gap, 0.0, cfg.stop_idm)))
+        acc = min(acc, self._curve_accel())
+        emergency = gap < cfg.idm.min_gap_m + 0.6 * self.v or stop_gap < 0.4 * self.v
+        lo = -(cfg.emergency_decel_mps2 if emergency else cfg.max_decel_mps2)
+        acc = float(np.clip(acc, lo, cfg.max_accel_mps2))
+        if acc < 0.0:  # soft stop: braking fades out with speed, so the car comes to rest without a jerk
+            acc = max(acc, -self.v / cfg.soft_stop_s)
+        jerk = cfg.emergency_jerk_mps3 if emergency else cfg.max_jerk_mps3
+        acc = float(np.clip(acc, self.a - jerk * dt, self.a + jerk * dt))
+        if self.v <= 0.0 and acc < 0.0:
+            acc = 0.0
+        v_new = max(0.0, self.v + acc * dt)
+        # --- lateral: pure pursuit on the offset reference
+        ld = max(cfg.lookahead_min_m, cfg.lookahead_gain_s * self.v + 3.0)
+        st = self.s + ld
+        tx, ty, th = p.pose_at(st)
+        d = float(self.offset(np.array(st)))
+        tx, ty = tx - d * np.sin(th), ty + d * np.cos(th)
+        alpha = np.arctan2(ty - self.y, tx - self.x) - self.yaw
+        alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+        dist = max(np.hypot(tx - self.x, ty - self.y), 1.0)
+        steer_cmd = float(np.arctan2(2.0 * EGO_WHEELBASE_M * np.sin(alpha), dist))
+        steer_cmd = float(np.clip(steer_cmd, -cfg.max_steer_rad, cfg.max_steer_rad))
+        rate = cfg.max_steer_rate_radps * dt
+        self.steer = float(np.clip(steer_cmd, self.steer - rate, self.steer + rate))
+        v_mid = 0.5 * (self.v + v_new)
+        self.yaw_rate = v_mid * np.tan(self.steer) / EGO_WHEELBASE_M
+        yaw_mid = self.yaw + 0.5 * self.yaw_rate * dt
+        self.x += v_mid * np.cos(yaw_mid) * dt
+        self.y += v_mid * np.sin(yaw_mid) * dt
+        self.yaw = float(np.arctan2(np.sin(self.yaw + self.yaw_rate * dt), np.cos(self.yaw + self.yaw_rate * dt)))
+        self.v, self.a = v_new, acc
+        self._trim()
+
+    # ------------------------------------------------------------------ constraints
+    def _curve_accel(self) -> float:
+        p = self.path
+        lo = int(np.searchsorted(p.s, self.s))
+        hi = int(np.searchsorted(p.s, self.s + max(40.0, self.v * self.v / 2.0 + 20.0)))
+        if hi <= lo:
+            return np.inf
+        k = np.abs(p.curvature[lo:hi])
+        ds = np.maximum(p.s[lo:hi] - self.s, 0.0)
+        v_c = np.sqrt(self.cfg.max_lateral_accel_mps2 / np.maximum(k, 1e-4))
+        need = (v_c ** 2 - self.v ** 2) / (2.0 * np.maximum(ds, 2.0))
+        a = float(np.min(need))
+        v_here = float(v_c[0])
+        if self.v > v_here:
+            a = min(a, (v_here - self.v) / 1.0)
+        return a if a < 0 else np.inf
+
+    def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]], crosswalk_busy: set[int],
+                  occ: Occupancy) -> float:
+        """Bumper gap to the nearest stop point ahead (red light, busy junction, busy crosswalk), inf if none."""
+        net, p, cfg = self.net, self.path, self.cfg
+        front = self.s + EGO_FRONT_M
+        for k in range(k0, len(p.fids)):
+            start = p.starts[k]
+            if start - self.s > 90.0:
+                break
+            ln = net.lanes[p.fids[k]]
+            for c0, c1, cw in ln.crosswalks:
+                stop = start + c0 - cfg.stop_margin_m
+                if cw in crosswalk_busy and stop > front - 0.5:
+                    return stop - front
+            if ln.kind != "connector" or ln.fid in self.committed:
+                continue
+            stop = start - cfg.stop_margin_m
+            if stop < front - 0.5:  # already past the line: we are in
+                self.committed.add(ln.fid)
+                continue
+            box_full = exit_blocked(net, ln.fid, EGO_FRONT_M + EGO_REAR_M, occ, -1)
+            if not ln.lit:
+                if box_full:
+                    return stop - front
+                self.committed.add(ln.fid)
+                continue
+            if ln.lit:
+                busy = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase}) or box_full
+                red, t_red = net.light_state(ln.fid, t)
+                clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
+                v_lim = float(min(ln.speed_limit_mps, np.sqrt(cfg.max_lateral_accel_mps2 / max(np.abs(ln.curvature).max(), 1e-4))))
+                t_clear = time_to_cover(clear, self.v, 1.2, max(v_lim, 3.0)) + cfg.clear_margin_s
+                if not red and not busy and t_red > t_clear:
+                    self.committed.add(ln.fid)
+                    continue
+                gap = stop - front
+                if not red and not busy and self.v ** 2 / (2.0 * max(gap, 0.1)) > cfg.max_decel_mps2:
+                    self.committed.add(ln.fid)  # cannot stop comfortably: go
+                    continue
+                return gap
+            return np.inf
+        return np.inf
+
+    # ------------------------------------------------------------------ lane changes and overtaking
+    def _maybe_change_lane(self, lane_fid, s_in, k, gap, lead_i, lead_static, objs, occ) -> None:
+        net, cfg = self.net, self.cfg
+        lane = net.lanes[lane_fid]
+        blocked = lead_i >= 0 and lead_static and gap < 50.0
+        if lane.kind != "lane" or (self.v < 2.0 and not blocked):
+            return
+        remaining = lane.length - s_in
+        l_lc = float(np.clip(3.2 * self.v, 20.0 if not blocked else 12.0, 45.0))
+        target = None
+        want = self.desired_out.get(lane.group_fid)
+        if blocked:
+            for cand in (lane.left_fid, lane.right_fid):
+                if cand is not None:
+                    target = cand
+                    break
+            if target is None:
+                self._maybe_overtake(lane, s_in, gap, lead_i, objs, occ)
+                return
+        elif want is not None:
+            reach = [c for c in lane.successors if net.lanes[net.lanes[c].successors[0]].group_fid == want]
+            if not reach:
+                rb_lanes = net.roadblocks[lane.group_fid].lane_fids
+                good = [f for f in rb_lanes
+                        if any(net.lanes[net.lanes[c].successors[0]].group_fid == want for c in net.lanes[f].successors)]
+                if good:
+                    i_cur = rb_lanes.index(lane_fid)
+                    i_good = rb_lanes.index(good[0]) if rb_lanes.index(good[0]) < i_cur else rb_lanes.index(good[-1])
+                    target = lane.left_fid if i_good < i_cur else lane.right_fid
+        if target is None:
+            return
+        if remaining < l_lc + 12.0 or not self._target_free(target, occ, l_lc):
+            if not blocked and remaining < l_lc + 12.0:  # give up this turn, take one from this lane
+                self.desired_out[lane.group_fid] = self._choose_out(lane.group_fid, from_lane=lane_fid)
+                self._rebuild(self.plan[:k + 1])
+            return
+        tp = LanePath(net, [target]).arrays()
+        s_t, d_t = tp.project(np.array([self.x, self.y]), s_in, window_m=30.0)
+        if blocked:
+            self.desired_out.pop(lane.group_fid, None)
+        self._rebuild([target])
+        self.s = s_t
+        self.offset_base = d_t
+        self.ramps = [(s_t, s_t + l_lc, -d_t)]
+        self.maneuver = "lane_change"
+        self.committed = set()
+
+    def _target_free(self, target: int, occ: Occupancy, l_lc: float) -> bool:
+        net = self.net
+        tl = net.lanes[target]
+        tp = LanePath(net, [target]).arrays()
+        s_t, _ = tp.project(np.array([self.x, self.y]), tp.length / 2, window_m=tp.length)
+        for so, vo, lo, io in occ.by_lane.get(target, ()):
+            if so >= s_t:
+                if so - s_t - 0.5 * lo - EGO_FRONT_M < max(10.0, 1.2 * self.v) + max(0.0, (self.v - vo) * 3.0):
+                    return False
+            else:
+                if s_t - so - 0.5 * lo - EGO_REAR_M < max(10.0, 1.5 * vo) + max(0.0, (vo - self.v) * 3.0):
+                    return False
+        for pred in tl.predecessors:  # vehicles about to enter the target lane from behind
+            for so, vo, lo, io in occ.by_lane.get(pred, ()):
+                if s_t + net.lanes[pred].length - so < max(12.0, 2.0 * vo):
+                    return False
+        return tl.length - s_t > l_lc + 12.0
+
+    def _maybe_overtake(self, lane, s_in, gap, lead_i, objs, occ) -> None:
+        net = self.net
+        if lane.oncoming_fid is None or len(net.roadblocks[lane.group_fid].lane_fids) != 1 or gap < 4.0:
+            return
+        size = objs["size"][lead_i]
+        s_obs0 = self.s + EGO_FRONT_M + gap
+        s_obs1 = s_obs0 + float(size[0])
+        lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
+        if s_obs1 + 30.0 > lane_start + lane.length:
+            return
+        up1 = s_obs0 - 1.5 if gap < 12.0 else s_obs0 - 5.0
+        up0 = max(self.s + 1.0, s_obs0 - 28.0)
+        up0 = min(up0, up1 - 9.0)
+        dn0, dn1 = s_obs1 + 9.0, s_obs1 + 29.0
+        if up0 < self.s - 1.0:
+            return
+        onc = net.lanes[lane.oncoming_fid]
+        dist = dn1 - self.s  # time to leave the zone, accelerating at 1.5 m/s^2 from the current speed
+        t_man = (-self.v + np.sqrt(self.v ** 2 + 3.0 * dist)) / 1.5 + 1.0
+        zone_end = dn1 + 10.0
+        # an oncoming car conflicts if it reaches the manoeuvre zone before the ego has left it
+        for so, vo, lo, io in occ.by_lane.get(onc.fid, ()):
+            s_eq = lane_start + lane.length * (1.0 - so / onc.length)
+            if s_eq > self.s - 5.0 and s_eq - vo * t_man < zone_end:
+                return
+        for pred in onc.predecessors:
+            for pp in [pred] + list(net.lanes[pred].predecessors):
+                base = lane_start + lane.length + (net.lanes[pred].length if pp != pred else 0.0)
+                for so, vo, lo, io in occ.by_lane.get(pp, ()):
+                    if base + net.lanes[pp].length - so - vo * t_man < zone_end:
+                        return
+        w = 0.5 * (lane.width_m + onc.width_m)
+        self.ramps = [(up0, up1, w), (dn0, dn1, -w)]
+        self.offset_base = 0.0
+        self.maneuver = "overtake"

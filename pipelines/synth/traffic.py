@@ -1,0 +1,274 @@
+"""Traffic of the synthetic world: lane-following vehicles (IDM), parked cars, pedestrians, static objects.
+
+What it computes: paths made of consecutive lanes and connectors, the Intelligent Driver Model
+(Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
+occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks when no vehicle is
+close, walking along sidewalks). Vehicles do not change lanes. Units: metres, seconds, radians, in the
+city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .roads import Lane, RoadNetwork
+
+#: Ego (nuPlan Pacifica) footprint relative to the rear axle, metres.
+EGO_FRONT_M = 4.049
+EGO_REAR_M = 1.127
+EGO_WIDTH_M = 2.297
+EGO_HEIGHT_M = 1.777
+EGO_WHEELBASE_M = 3.089
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """IDM parameters: desired time gap, minimum gap, max acceleration, comfortable deceleration."""
+
+    time_gap_s: float = 1.4
+    min_gap_m: float = 2.5
+    max_accel_mps2: float = 1.5
+    comfort_decel_mps2: float = 2.0
+    delta: float = 4.0
+
+
+def idm_accel(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, p: IDMParams) -> np.ndarray:
+    """IDM acceleration.
+
+    Args:
+        v: (...) own speed m/s; v0: (...) desired speed; gap: (...) bumper gap to the leader (inf = none);
+        v_lead: (...) leader speed.
+    Returns:
+        (...) acceleration m/s^2 (unclipped).
+    """
+    v = np.asarray(v, dtype=np.float64)
+    v0 = np.maximum(np.asarray(v0, dtype=np.float64), 0.1)
+    free = 1.0 - (v / v0) ** p.delta
+    s_star = p.min_gap_m + np.maximum(0.0, v * p.time_gap_s + v * (v - v_lead)
+                                      / (2.0 * np.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2)))
+    gap = np.maximum(np.asarray(gap, dtype=np.float64), 0.1)
+    inter = np.where(np.isfinite(gap), (s_star / gap) ** 2, 0.0)
+    return p.max_accel_mps2 * (free - inter)
+
+
+def idm_scalar(v: float, v0: float, gap: float, v_lead: float, p: IDMParams) -> float:
+    """`idm_accel` for one vehicle, on Python floats (the per-agent loop's hot path)."""
+    free = 1.0 - (v / max(v0, 0.1)) ** p.delta
+    if gap == math.inf:
+        return p.max_accel_mps2 * free
+    s_star = p.min_gap_m + max(0.0, v * p.time_gap_s + v * (v - v_lead)
+                               / (2.0 * math.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2)))
+    return p.max_accel_mps2 * (free - (s_star / max(gap, 0.1)) ** 2)
+
+
+class LanePath:
+    """Consecutive lanes/connectors as one polyline with arc length.
+
+    Attributes:
+        fids: lane fids in order; starts: (L,) arc length where each begins; xy (M, 2); s (M,);
+        heading (M,); curvature (M,); speed (M,) speed limit at each point; lane_idx (M,) index into fids.
+    """
+
+    def __init__(self, net: RoadNetwork, fids: list[int]):
+        self.net = net
+        self.fids: list[int] = []
+        self._xy, self._h, self._k, self._v, self._li, self._s = [], [], [], [], [], []
+        self.starts: list[float] = []
+        self.length = 0.0
+        for f in fids:
+            self.append(f)
+
+    def append(self, fid: int) -> None:
+        ln = self.net.lanes[fid]
+        start = self.length
+        sl = slice(1, None) if self.fids else slice(None)
+        self.starts.append(start)
+        self.fids.append(fid)
+        self._xy.append(ln.xy[sl])
+        self._h.append(ln.heading[sl])
+        self._k.append(ln.curvature[sl])
+        self._v.append(np.full(len(ln.s[sl]), ln.speed_limit_mps))
+        self._li.append(np.full(len(ln.s[sl]), len(self.fids) - 1))
+        self._s.append(ln.s[sl] + start)
+        self.length = start + ln.length
+        self._dirty = True
+
+    def _pack(self) -> None:
+        if self._dirty:
+            self.xy = np.concatenate(self._xy)
+            self.heading = np.unwrap(np.concatenate(self._h))
+            self.curvature = np.concatenate(self._k)
+            self.speed = np.concatenate(self._v)
+            self.lane_idx = np.concatenate(self._li)
+            self.s = np.concatenate(self._s)
+            self._s_list = self.s.tolist()
+            self._xy_list = self.xy.tolist()
+            self._h_list = self.heading.tolist()
+            self._dirty = False
+
+    def arrays(self) -> "LanePath":
+        self._pack()
+        return self
+
+    def pose_at(self, s: float) -> tuple[float, float, float]:
+        """(x, y, heading) at arc length s (clamped to the path)."""
+        self._pack()
+        sl, xy, hl = self._s_list, self._xy_list, self._h_list
+        s = min(max(s, 0.0), self.length)
+        i = bisect.bisect_right(sl, s) - 1
+        i = min(max(i, 0), len(sl) - 2)
+        t = (s - sl[i]) / max(sl[i + 1] - sl[i], 1e-9)
+        x = xy[i][0] + t * (xy[i + 1][0] - xy[i][0])
+        y = xy[i][1] + t * (xy[i + 1][1] - xy[i][1])
+        h = hl[i] + t * (hl[i + 1] - hl[i])
+        return x, y, h
+
+    def index_at(self, s: float) -> int:
+        """Index of the first path point at or after arc length s (clamped)."""
+        self._pack()
+        return min(bisect.bisect_left(self._s_list, s), len(self._s_list) - 1)
+
+    def lane_at(self, s: float) -> tuple[int, int, float]:
+        """(index into fids, lane fid, arc length within that lane) at path arc length s."""
+        k = bisect.bisect_right(self.starts, s) - 1
+        k = min(max(k, 0), len(self.fids) - 1)
+        return k, self.fids[k], s - self.starts[k]
+
+    def project(self, p: np.ndarray, s_hint: float, window_m: float = 15.0) -> tuple[float, float]:
+        """(arc length, signed lateral offset) of point p, searched near s_hint."""
+        self._pack()
+        lo = int(np.searchsorted(self.s, s_hint - window_m))
+        hi = int(np.searchsorted(self.s, s_hint + window_m)) + 1
+        lo, hi = max(lo, 0), min(max(hi, lo + 2), len(self.s))
+        a, b = self.xy[lo:hi - 1], self.xy[lo + 1:hi]
+        d = b - a
+        seg2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+        t = np.clip(np.einsum("ij,ij->i", p - a, d) / seg2, 0.0, 1.0)
+        q = a + t[:, None] * d
+        dist2 = np.einsum("ij,ij->i", p - q, p - q)
+        j = int(np.argmin(dist2))
+        s = self.s[lo + j] + t[j] * np.sqrt(seg2[j])
+        cross = d[j, 0] * (p[1] - a[j, 1]) - d[j, 1] * (p[0] - a[j, 0])
+        return float(s), float(np.sign(cross) * np.sqrt(dist2[j]))
+
+
+def random_lane_walk(net: RoadNetwork, start_fid: int, length_m: float, rng: np.random.Generator,
+                     avoid: set[int] = frozenset()) -> list[int]:
+    """A random sequence of lanes/connectors from `start_fid` of at least `length_m` (or until a dead end)."""
+    fids, total = [start_fid], net.lanes[start_fid].length
+    while total < length_m:
+        succ = [f for f in net.lanes[fids[-1]].successors
+                if f not in avoid and not any(g in avoid for g in net.lanes[f].successors)]
+        if not succ:
+            break
+        f = succ[int(rng.integers(len(succ)))]
+        fids.append(f)
+        total += net.lanes[f].length
+    return fids
+
+
+@dataclass
+class Agent:
+    """One non-ego object. kind: "vehicle" (moving or parked), "pedestrian", or a static name."""
+
+    ident: int
+    name: str
+    size: np.ndarray                  # (3,) length, width, height
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    v: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    active: bool = True
+    path: LanePath | None = None      # moving vehicles
+    s: float = 0.0
+    a: float = 0.0
+    v0: float = 10.0
+    walk: np.ndarray | None = None     # pedestrians: (M, 2) polyline to walk
+    walk_s: float = 0.0
+    walk_len: float = 0.0
+    start_t: float = 0.0               # pedestrians: time they start moving
+    crosswalk: int | None = None
+    committed: set[int] = field(default_factory=set)  # connectors this vehicle committed to enter
+    v0_cache: tuple[int, float] | None = None
+    walk_cache: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def place_on_walk(agent: Agent) -> None:
+    """Update a pedestrian's pose from its walk polyline and arc length."""
+    w = agent.walk
+    if agent.walk_cache is None:
+        seg = np.hypot(*np.diff(w, axis=0).T)
+        agent.walk_cache = (seg, np.concatenate([[0.0], np.cumsum(seg)]))
+    seg, cs = agent.walk_cache
+    s = min(agent.walk_s, cs[-1])
+    i = min(int(np.searchsorted(cs, s, side="right")) - 1, len(w) - 2)
+    t = (s - cs[i]) / max(seg[i], 1e-9)
+    p = w[i] + t * (w[i + 1] - w[i])
+    h = float(np.arctan2(*(w[i + 1] - w[i])[::-1]))
+    agent.x, agent.y, agent.yaw = float(p[0]), float(p[1]), h
+
+
+class Occupancy:
+    """Who is on which lane: lane fid -> list of (s within lane, speed, length, agent id)."""
+
+    def __init__(self) -> None:
+        self.by_lane: dict[int, list[tuple[float, float, float, int]]] = {}
+
+    def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:
+        self.by_lane.setdefault(fid, []).append((s, v, length, ident))
+
+
+def time_to_cover(distance_m: float, v: float, accel_mps2: float = 1.4, v_max: float = 15.0) -> float:
+    """Seconds to drive `distance_m` from speed v, accelerating at `accel_mps2` up to `v_max`."""
+    if distance_m <= 0:
+        return 0.0
+    v = min(v, v_max)
+    d_acc = max(v_max * v_max - v * v, 0.0) / (2.0 * accel_mps2)
+    if distance_m <= d_acc:
+        return (-v + math.sqrt(v * v + 2.0 * accel_mps2 * distance_m)) / accel_mps2
+    return (v_max - v) / accel_mps2 + (distance_m - d_acc) / v_max
+
+
+def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:
+    """"Don't block the box": True if the lane after a connector has no room for this vehicle."""
+    nxt = net.lanes[connector_fid].successors[0]
+    for so, vo, lo, io in occ.by_lane.get(nxt, ()):
+        if io != ident and so - 0.5 * lo < own_len + 3.0 and vo < 3.0:
+            return True
+    return False
+
+
+def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
+                horizon_m: float = 60.0) -> tuple[float, float]:
+    """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path (inf if none)."""
+    k0, _, _ = path.lane_at(s)
+    best_gap, best_v = np.inf, 0.0
+    for k in range(k0, len(path.fids)):
+        start = path.starts[k]
+        if start - s > horizon_m:
+            break
+        fid = path.fids[k]
+        lane = net.lanes[fid]
+        cands = list(occ.by_lane.get(fid, ()))
+        if lane.kind == "connector":  # merging siblings: same entry lane
+            for sib in net.lanes[lane.successors[0]].predecessors:
+                if sib != fid:
+                    sl = net.lanes[sib].length
+                    cands += [(lane.length - (sl - so), vo, lo, io) for so, vo, lo, io in occ.by_lane.get(sib, ())]
+        for so, vo, lo, io in cands:
+            if io == ident:
+                continue
+            pos = start + so
+            if pos <= s:
+                continue
+            gap = pos - s - 0.5 * (own_len + lo)
+            if gap < best_gap:
+                best_gap, best_v = gap, vo
+        if best_gap < np.inf:
+            break
+    return best_gap, best_v

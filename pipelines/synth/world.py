@@ -1,0 +1,488 @@
+"""One synthetic log: set up traffic around the expert ego, simulate at 10 Hz, sample 2 Hz OpenScene frames.
+
+What it computes: a deterministic (per seed and log index) simulation on a `RoadNetwork` and its
+OpenScene frames (`pipelines.scenes.model.Frame`, every key of navsim-data.md 1.2): ego pose at the rear
+axle, [vx, vy, ax, ay] in the ego frame, the driving command as OpenScene computes it (the point 20 m
+further along the route centreline, lateral offset >= +2 m left, <= -2 m right; navsim-data.md 1.4), the
+route `roadblock_ids` (roadblocks and roadblock connectors in driving order, the same in every frame),
+`traffic_lights` (connector fid, is_red) of lit junctions near the ego, annotations in the ego frame with
+stable track tokens, camera entries for all 8 cameras and the LiDAR path (and, optionally, the sweep).
+Units: metres, seconds, radians; timestamps in integer microseconds, 500,000 apart.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipelines.core.geometry import global_to_local, quaternion_from_yaw, wrap_angle
+from pipelines.scenes.model import CAMERA_NAMES, Annotations, Camera, Frame
+from .expert import Ego, ExpertConfig
+from .lidar import LidarConfig, cast_sweep
+from .roads import NetworkConfig, RoadNetwork
+from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
+                      Occupancy, exit_blocked, idm_scalar, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
+
+FRAME_DT_S = 0.5
+BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Per-log simulation parameters (units in names)."""
+
+    frames_per_log: int = 40
+    sim_dt_s: float = 0.1
+    traffic_substeps: int = 2
+    warmup_s: float = 3.0
+    tail_s: float = 4.0
+    traffic_radius_m: float = 220.0
+    vehicle_spacing_min_m: float = 25.0
+    vehicle_spacing_max_m: float = 80.0
+    max_vehicles: int = 36
+    max_parked: int = 30
+    crosswalk_pedestrian_interval_s: float = 10.0
+    sidewalk_pedestrians: int = 6
+    roadside_static_objects: int = 4
+    blocked_lane_probability: float = 0.2
+    annotation_radius_m: float = 60.0
+    light_radius_m: float = 150.0
+    command_lookahead_m: float = 20.0
+    command_lateral_m: float = 2.0
+    lidar: bool = True
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    lidar_config: LidarConfig = field(default_factory=LidarConfig)
+
+
+def token_hex(*parts) -> str:
+    """A 16-hex token, a pure function of its parts."""
+    return hashlib.blake2b("/".join(map(str, parts)).encode(), digest_size=8).hexdigest()
+
+
+@dataclass
+class SimResult:
+    """10 Hz traces of one log (T steps after warm-up) and 2 Hz object snapshots.
+
+    ego: (T, 6) x, y, yaw, v, a, yaw_rate; ego_lane: (T,) lane fid; ref_heading: (T,); t: (T,) seconds.
+    frames_objects: per frame, dict of arrays (ident, name, xy, yaw, size, vxy).
+    future_path: (P, 2) the ego's driven positions followed by its planned reference (for commands).
+    """
+
+    ego: np.ndarray
+    ego_lane: np.ndarray
+    ref_heading: np.ndarray
+    t: np.ndarray
+    frame_steps: np.ndarray
+    frames_objects: list[dict[str, np.ndarray]]
+    future_path: np.ndarray
+    route: list[int]
+    lights: list[list[tuple[int, bool]]]
+    maneuvers: list[str]
+
+
+# --------------------------------------------------------------------------------------------- setup
+def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
+    lanes = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0]
+    start = lanes[int(rng.integers(len(lanes)))]
+    s0 = float(rng.uniform(5.0, start.length - 40.0))
+    v0 = float(rng.uniform(0.0, 0.95) * start.speed_limit_mps)
+    ego = Ego(net, start.fid, s0, v0, cfg.expert, rng)
+    ex, ey = ego.x, ego.y
+    agents: list[Agent] = []
+    ident = 0
+    blocked: set[int] = set()
+    # a blocked lane ahead (broken-down car or a work zone)
+    if rng.random() < cfg.blocked_lane_probability and start.length - s0 > 90.0:
+        sb = s0 + float(rng.uniform(45.0, min(80.0, start.length - s0 - 40.0)))
+        j = int(np.searchsorted(start.s, sb))
+        bx, by = start.xy[j]
+        bh = float(start.heading[j])
+        blocked.add(start.fid)
+        if rng.random() < 0.5:
+            agents.append(Agent(ident, "vehicle", np.array([4.7, 1.95, 1.6]), bx, by, bh))
+            ident += 1
+        else:
+            t, nrm = np.array([np.cos(bh), np.sin(bh)]), np.array([-np.sin(bh), np.cos(bh)])
+            for k, (dl, dn) in enumerate(((-3.0, -0.9), (-3.0, 0.0), (-3.0, 0.9))):
+                p = np.array([bx, by]) + dl * t + dn * nrm
+                agents.append(Agent(ident, "traffic_cone", np.array([0.4, 0.4, 0.7]), p[0], p[1], bh))
+                ident += 1
+            agents.append(Agent(ident, "barrier", np.array([0.5, 2.4, 1.0]), bx, by, bh))
+            ident += 1
+    # moving vehicles on lanes near the ego
+    near = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.fid not in blocked
+            and np.min(np.hypot(ln.xy[:, 0] - ex, ln.xy[:, 1] - ey)) < cfg.traffic_radius_m]
+    cands = []
+    for ln in near:
+        s = float(rng.uniform(3.0, cfg.vehicle_spacing_max_m))
+        while s < ln.length - 3.0:
+            cands.append((ln.fid, s))
+            s += float(rng.uniform(cfg.vehicle_spacing_min_m, cfg.vehicle_spacing_max_m))
+    order = rng.permutation(len(cands))
+    n_veh = 0
+    for i in order:
+        if n_veh >= cfg.max_vehicles:
+            break
+        fid, s = cands[i]
+        ln = net.lanes[fid]
+        x, y = ln.xy[min(int(np.searchsorted(ln.s, s)), len(ln.s) - 1)]
+        if np.hypot(x - ex, y - ey) < 14.0:
+            continue
+        truck = rng.random() < 0.08
+        size = np.array([rng.uniform(8, 11), 2.5, 3.3]) if truck else \
+            np.array([rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.05), rng.uniform(1.45, 1.9)])
+        path = LanePath(net, random_lane_walk(net, fid, 450.0, rng, blocked)).arrays()
+        v = float(rng.uniform(0.5, 0.9) * ln.speed_limit_mps)
+        a = Agent(ident, "vehicle", size, path=path, s=s, v=v, v0=ln.speed_limit_mps * rng.uniform(0.85, 1.05))
+        agents.append(a)
+        ident += 1
+        n_veh += 1
+    # parked cars (shoulders, carparks)
+    if len(net.parking_slots):
+        d = np.hypot(net.parking_slots[:, 0] - ex, net.parking_slots[:, 1] - ey)
+        for j in np.argsort(d, kind="stable")[:cfg.max_parked]:
+            if d[j] > cfg.traffic_radius_m:
+                break
+            px, py, ph = net.parking_slots[j]
+            size = np.array([rng.uniform(4.2, 5.0), rng.uniform(1.8, 2.0), rng.uniform(1.45, 1.8)])
+            agents.append(Agent(ident, "vehicle", size, float(px), float(py), float(ph)))
+            ident += 1
+    # pedestrians: crossing at crosswalks, walking on sidewalks
+    for cw in net.crosswalks.values():
+        c = 0.5 * (cw.a + cw.b)
+        if np.hypot(c[0] - ex, c[1] - ey) > cfg.traffic_radius_m:
+            continue
+        t_s = float(rng.uniform(0.0, cfg.crosswalk_pedestrian_interval_s))
+        total = cfg.warmup_s + cfg.frames_per_log * FRAME_DT_S + cfg.tail_s
+        while t_s < total:
+            ends = (cw.a, cw.b) if rng.random() < 0.5 else (cw.b, cw.a)
+            jitter = rng.uniform(-1.2, 1.2) * (cw.b - cw.a)[::-1] / np.linalg.norm(cw.b - cw.a) * np.array([-1, 1])
+            walk = np.stack([ends[0] + jitter, ends[1] + jitter])
+            a = Agent(ident, "pedestrian", np.array([0.7, 0.7, rng.uniform(1.55, 1.9)]), walk=walk,
+                      walk_len=float(np.linalg.norm(walk[1] - walk[0])), start_t=t_s, crosswalk=cw.fid,
+                      v0=float(rng.uniform(1.1, 1.6)), active=False)
+            place_on_walk(a)
+            agents.append(a)
+            ident += 1
+            t_s += float(rng.uniform(0.6, 1.4) * cfg.crosswalk_pedestrian_interval_s)
+    paths = [w for w in net.walk_paths if np.min(np.hypot(w[:, 0] - ex, w[:, 1] - ey)) < 80.0]
+    for _ in range(cfg.sidewalk_pedestrians if paths else 0):
+        w = paths[int(rng.integers(len(paths)))]
+        if rng.random() < 0.5:
+            w = w[::-1]
+        seg = np.hypot(*np.diff(w, axis=0).T)
+        a = Agent(ident, "pedestrian", np.array([0.7, 0.7, rng.uniform(1.55, 1.9)]), walk=w,
+                  walk_len=float(seg.sum()), walk_s=float(rng.uniform(0, seg.sum())), v0=float(rng.uniform(1.0, 1.5)),
+                  start_t=0.0)
+        place_on_walk(a)
+        agents.append(a)
+        ident += 1
+    for _ in range(cfg.roadside_static_objects if paths else 0):
+        w = paths[int(rng.integers(len(paths)))]
+        p = w[int(rng.integers(len(w)))]
+        name = ("traffic_cone", "generic_object", "barrier")[int(rng.integers(3))]
+        size = {"traffic_cone": [0.4, 0.4, 0.7], "generic_object": [0.8, 0.6, 1.0], "barrier": [0.5, 2.0, 1.0]}[name]
+        agents.append(Agent(ident, name, np.array(size), float(p[0]), float(p[1]), float(rng.uniform(-np.pi, np.pi))))
+        ident += 1
+    for a in agents:
+        if a.path is not None:
+            a.x, a.y, a.yaw = a.path.pose_at(a.s)
+    return ego, agents
+
+
+def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
+    """Arrays over the active agents; movers are moved by `lag_s` along their motion (sub-sampled updates)."""
+    act = [a for a in agents if a.active]
+    poses = []
+    for a in act:
+        if lag_s != 0 and a.path is not None and a.v > 0:
+            poses.append(a.path.pose_at(a.s + a.v * lag_s))
+        elif lag_s != 0 and a.walk is not None and (a.vx or a.vy):
+            poses.append((a.x + a.vx * lag_s, a.y + a.vy * lag_s, a.yaw))
+        else:
+            poses.append((a.x, a.y, a.yaw))
+    return {"xy": np.array([[p[0], p[1]] for p in poses]).reshape(-1, 2),
+            "yaw": np.array([p[2] for p in poses]), "size": np.array([a.size for a in act]).reshape(-1, 3),
+            "vxy": np.array([[a.vx, a.vy] for a in act]).reshape(-1, 2),
+            "static": np.array([a.path is None and a.walk is None for a in act], dtype=bool),
+            "is_ped": np.array([a.name == "pedestrian" for a in act], dtype=bool),
+            "ident": np.array([a.ident for a in act], dtype=np.int64),
+            "name": np.array([a.name for a in act], dtype=object)}
+
+
+# --------------------------------------------------------------------------------------------- simulation
+def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -> SimResult:
+    """Simulate one log at `cfg.sim_dt_s` and keep the traces the frames need."""
+    ego, agents = _spawn(net, cfg, rng)
+    dt = cfg.sim_dt_s
+    n_warm = int(round(cfg.warmup_s / dt))
+    per_frame = int(round(FRAME_DT_S / dt))
+    n_log = cfg.frames_per_log * per_frame
+    n_tail = int(round(cfg.tail_s / dt))
+    n_total = n_warm + n_log + n_tail
+    idm = IDMParams()
+    stop_idm = IDMParams(time_gap_s=0.8, min_gap_m=0.5)
+    ego_tr, lane_tr, head_tr, man_tr = [], [], [], []
+    frames_objects, lights = [], []
+    frame_steps = []
+    lit = [i for i in net.intersections.values() if i.lit]
+    for step in range(n_total):
+        t = step * dt
+        # occupancy of lanes (vehicles and ego)
+        occ = Occupancy()
+        junction_busy: dict[int, set[int]] = {}
+        for a in agents:
+            if a.path is not None and a.active:
+                _, fid, s_in = a.path.lane_at(a.s)
+                occ.add(fid, s_in, a.v, float(a.size[0]), a.ident)
+                ln = net.lanes[fid]
+                if ln.kind == "connector" and ln.lit:
+                    junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
+        _, efid, es_in = ego.path.lane_at(ego.s)
+        occ.add(efid, es_in + 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
+        eln = net.lanes[efid]
+        if eln.kind == "connector" and eln.lit:
+            junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
+        crosswalk_busy = {a.crosswalk for a in agents if a.name == "pedestrian" and a.crosswalk is not None
+                          and a.active}
+        # traffic is advanced every `traffic_substeps` steps, to the end of its sub-step: on the steps in
+        # between its state is ahead of time t by this much (negative lag)
+        lag = -((cfg.traffic_substeps - step % cfg.traffic_substeps) % cfg.traffic_substeps) * dt
+        # record frames (after warm-up, every 0.5 s)
+        if step >= n_warm:
+            ego_tr.append([ego.x, ego.y, ego.yaw, ego.v, ego.a, ego.yaw_rate])
+            lane_tr.append(ego.lane_fid)
+            head_tr.append(ego.ref_heading)
+            man_tr.append(ego.maneuver)
+            if (step - n_warm) % per_frame == 0 and (step - n_warm) // per_frame < cfg.frames_per_log:
+                frame_steps.append(step - n_warm)
+                frames_objects.append(_objects(agents, lag))
+                near = [i for i in lit if np.hypot(i.center[0] - ego.x, i.center[1] - ego.y) < cfg.light_radius_m]
+                lights.append([(c, bool(net.light_state(c, t)[0])) for i in near for c in i.connector_fids])
+        # ego
+        objs = _objects(agents, lag)
+        ego.step(t, dt, objs, occ, junction_busy, crosswalk_busy, decide=(step % 5 == 0))
+        # vehicles
+        if step % cfg.traffic_substeps == 0:
+            tdt = dt * cfg.traffic_substeps
+            for a in agents:
+                if a.path is not None and a.active:
+                    _step_vehicle(net, a, t, tdt, occ, junction_busy, crosswalk_busy, idm, stop_idm)
+                elif a.walk is not None:
+                    _step_pedestrian(net, a, t, tdt, occ)
+    future = np.array([[e[0], e[1]] for e in ego_tr])
+    s_end = ego.s
+    ext = np.array([ego.path.pose_at(s_end + d)[:2] for d in np.arange(1.0, 120.0, 1.0)])
+    future_path = np.concatenate([future, ext])
+    route = _route_roadblocks(net, lane_tr, ego)
+    return SimResult(ego=np.array(ego_tr), ego_lane=np.array(lane_tr), ref_heading=np.array(head_tr),
+                     t=np.arange(len(ego_tr)) * dt, frame_steps=np.array(frame_steps),
+                     frames_objects=frames_objects, future_path=future_path, route=route, lights=lights,
+                     maneuvers=man_tr)
+
+
+def _route_roadblocks(net: RoadNetwork, lane_trace: list[int], ego: Ego) -> list[int]:
+    route: list[int] = []
+    fids = list(lane_trace)
+    k, _, _ = ego.path.lane_at(ego.s)
+    fids += ego.path.fids[k:k + 4]
+    for f in fids:
+        g = net.lanes[f].group_fid
+        if not route or route[-1] != g:
+            if g in route:  # a loop: keep the first visit order, do not repeat
+                continue
+            route.append(g)
+    return route
+
+
+def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm, stop_idm) -> None:
+    gap, v_lead = lane_leader(net, a.path, a.s, float(a.size[0]), a.ident, occ)
+    i = a.path.index_at(a.s)
+    if a.v0_cache is None or i >= a.v0_cache[0]:  # desired speed (limit, curves), refreshed every ~10 m
+        j = a.path.index_at(a.s + 30.0)
+        kmax = float(np.max(np.abs(a.path.curvature[i:j + 1])))
+        a.v0_cache = (a.path.index_at(a.s + 10.0), min(a.v0, float(a.path.speed[i]),
+                                                        max(math.sqrt(2.0 / max(kmax, 1e-4)), 3.0)))
+    v0 = a.v0_cache[1]
+    acc = idm_scalar(a.v, v0, gap, v_lead, idm)
+    # stop lines: red lights, busy junctions, busy crosswalks
+    k0, _, _ = a.path.lane_at(a.s)
+    front = a.s + 0.5 * float(a.size[0])
+    for k in range(k0, len(a.path.fids)):
+        start = a.path.starts[k]
+        if start - a.s > 70.0:
+            break
+        ln = net.lanes[a.path.fids[k]]
+        stop = None
+        for c0, c1, cw in ln.crosswalks:
+            if cw in crosswalk_busy and start + c0 - 1.0 > front - 0.3:
+                stop = start + c0 - 1.0
+                break
+        if stop is None and ln.kind == "connector" and not ln.lit and ln.fid not in a.committed:
+            line = start - 1.0
+            if line < front - 0.3:
+                a.committed.add(ln.fid)
+            elif exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident):
+                stop = line
+        if stop is None and ln.kind == "connector" and ln.lit and ln.fid not in a.committed:
+            line = start - 1.0
+            if line < front - 0.3:
+                a.committed.add(ln.fid)
+            else:
+                red, t_red = net.light_state(ln.fid, t)
+                busy = junction_busy.get(ln.intersection_fid, set()) - {ln.phase}
+                busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident)
+                t_clear = time_to_cover(start + ln.length + 0.5 * a.size[0] + 1.0 - a.s, a.v, 1.4, v0) + 0.5
+                if not red and not busy and t_red > t_clear:
+                    a.committed.add(ln.fid)
+                elif not red and not busy and a.v ** 2 / (2 * max(line - front, 0.1)) > 3.0:
+                    a.committed.add(ln.fid)
+                else:
+                    stop = line
+        if stop is not None:
+            acc = min(acc, idm_scalar(a.v, v0, stop - front, 0.0, stop_idm))
+            break
+    acc = min(max(acc, -6.0), 2.0)
+    v_new = max(0.0, a.v + acc * dt)
+    a.s += 0.5 * (a.v + v_new) * dt
+    a.v, a.a = v_new, acc
+    if a.s >= a.path.length - 1.0:
+        a.active = False
+        return
+    a.x, a.y, a.yaw = a.path.pose_at(a.s)
+    a.vx, a.vy = a.v * math.cos(a.yaw), a.v * math.sin(a.yaw)
+
+
+def _step_pedestrian(net, a: Agent, t, dt, occ) -> None:
+    if a.crosswalk is not None:
+        if not a.active:
+            if t < a.start_t:
+                return
+            cw = net.crosswalks[a.crosswalk]
+            for f in cw.lane_fids:  # wait at the kerb while a vehicle is close to the crosswalk
+                c0 = next(c[0] for c in net.lanes[f].crosswalks if c[2] == cw.fid)
+                for so, vo, lo, io in occ.by_lane.get(f, ()):
+                    if -2.0 < c0 - so < max(25.0, 2.5 * vo):
+                        return
+            a.active = True
+        a.walk_s += a.v0 * dt
+        if a.walk_s >= a.walk_len:
+            a.active = False
+            a.walk = None
+            a.vx = a.vy = 0.0
+            return
+    else:
+        a.walk_s += a.v0 * dt
+        if a.walk_s >= a.walk_len:
+            a.walk_s = a.walk_len
+            a.vx = a.vy = 0.0
+            place_on_walk(a)
+            return
+    place_on_walk(a)
+    a.vx, a.vy = a.v0 * np.cos(a.yaw), a.v0 * np.sin(a.yaw)
+
+
+# --------------------------------------------------------------------------------------------- frames
+def driving_commands(sim: SimResult, cfg: WorldConfig) -> np.ndarray:
+    """(F, 4) one-hot commands (left, straight, right, unknown) from the route 20 m ahead (OpenScene rule)."""
+    path = sim.future_path
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    cs = np.concatenate([[0.0], np.cumsum(seg)])
+    out = np.zeros((len(sim.frame_steps), 4), dtype=np.int64)
+    for f, st in enumerate(sim.frame_steps):
+        target = cs[st] + cfg.command_lookahead_m
+        if target > cs[-1]:
+            out[f, 3] = 1
+            continue
+        p = np.array([np.interp(target, cs, path[:, 0]), np.interp(target, cs, path[:, 1])])
+        origin = np.array([path[st, 0], path[st, 1], sim.ref_heading[st]])
+        lat = global_to_local(np.array([[p[0], p[1], 0.0]]), origin)[0, 1]
+        out[f, 0 if lat >= cfg.command_lateral_m else (2 if lat <= -cfg.command_lateral_m else 1)] = 1
+    return out
+
+
+#: camera name -> (yaw of the optical axis in the ego frame, translation (x, y, z) m)
+_CAMERA_RIG = {"CAM_F0": (0.0, (1.9, 0.0, 1.6)), "CAM_L0": (np.deg2rad(55), (1.7, 0.5, 1.6)),
+               "CAM_L1": (np.deg2rad(110), (0.9, 0.9, 1.6)), "CAM_L2": (np.deg2rad(150), (-0.2, 0.7, 1.6)),
+               "CAM_R0": (np.deg2rad(-55), (1.7, -0.5, 1.6)), "CAM_R1": (np.deg2rad(-110), (0.9, -0.9, 1.6)),
+               "CAM_R2": (np.deg2rad(-150), (-0.2, -0.7, 1.6)), "CAM_B0": (np.pi, (-1.0, 0.0, 1.6))}
+_INTRINSICS = np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]])
+_DISTORTION = np.array([-0.356, 0.172, -0.00097, -0.00043, -0.045])
+
+
+def _camera(log_name: str, name: str, token: str) -> Camera:
+    yaw, trans = _CAMERA_RIG[name]
+    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    rot = np.stack([right, down, fwd], axis=1)  # camera axes (x right, y down, z forward) in the ego frame
+    return Camera(data_path=f"{log_name}/{name}/{token}.jpg", sensor2lidar_rotation=rot,
+                  sensor2lidar_translation=np.asarray(trans, dtype=np.float64), intrinsics=_INTRINSICS.copy(),
+                  distortion=_DISTORTION.copy())
+
+
+def build_frames(net: RoadNetwork, sim: SimResult, cfg: WorldConfig, *, log_name: str, log_index: int,
+                 seed: int, vehicle_name: str) -> tuple[list[Frame], list[np.ndarray | None]]:
+    """The OpenScene frames of a simulated log and (when cfg.lidar) their (6, N) float32 sweeps."""
+    commands = driving_commands(sim, cfg)
+    t0_us = int((BASE_TIME + _dt.timedelta(hours=log_index)).timestamp() * 1_000_000)
+    tokens = [token_hex(seed, log_index, "frame", f) for f in range(len(sim.frame_steps))]
+    scene_token = token_hex(seed, log_index, "scene")
+    log_token = token_hex(seed, log_index, "log")
+    route = tuple(str(r) for r in sim.route)
+    kerbs = net.kerbs
+    frames, sweeps = [], []
+    for f, st in enumerate(sim.frame_steps):
+        x, y, yaw, v, a, yr = sim.ego[st]
+        objs = sim.frames_objects[f]
+        d = np.hypot(objs["xy"][:, 0] - x, objs["xy"][:, 1] - y) if len(objs["yaw"]) else np.zeros(0)
+        keep = d < cfg.annotation_radius_m
+        origin = np.array([x, y, yaw])
+        if np.any(keep):
+            loc = global_to_local(np.concatenate([objs["xy"][keep], objs["yaw"][keep, None]], axis=1), origin)
+            size = objs["size"][keep]
+            boxes = np.concatenate([loc[:, :2], 0.5 * size[:, 2:3], size, loc[:, 2:3]], axis=1)
+            c, s = np.cos(yaw), np.sin(yaw)
+            vxy = objs["vxy"][keep]
+            vel = np.stack([c * vxy[:, 0] + s * vxy[:, 1], -s * vxy[:, 0] + c * vxy[:, 1], np.zeros(len(vxy))], 1)
+            ids = objs["ident"][keep]
+            anns = Annotations(boxes=boxes, names=np.asarray(objs["name"][keep], dtype=str), velocity_3d=vel,
+                               instance_tokens=np.array([token_hex(seed, log_index, "inst", i, f) for i in ids],
+                                                        dtype=object),
+                               track_tokens=np.array([token_hex(seed, log_index, "track", i) for i in ids],
+                                                     dtype=object))
+        else:
+            anns = Annotations.empty()
+        lidar_path = f"{log_name}/MergedPointCloud/{tokens[f]}.pcd"
+        if cfg.lidar:
+            kd = np.minimum(np.hypot(kerbs[:, 0, 0] - x, kerbs[:, 0, 1] - y), np.hypot(kerbs[:, 1, 0] - x, kerbs[:, 1, 1] - y))
+            kl = kerbs[kd < cfg.lidar_config.max_range_m + 5.0]
+            kl_local = global_to_local(np.concatenate([kl.reshape(-1, 2), np.zeros((len(kl) * 2, 1))], 1),
+                                       origin)[:, :2].reshape(-1, 2, 2)
+            lidar_boxes = anns.boxes if len(anns) else np.zeros((0, 7))
+            noise_rng = np.random.default_rng([seed, log_index, f, 7])
+            sweeps.append(cast_sweep(lidar_boxes, np.asarray(anns.names), kl_local, cfg.lidar_config, noise_rng))
+        else:
+            sweeps.append(None)
+        can_bus = np.zeros(18)
+        can_bus[:3] = (x, y, 0.0)
+        can_bus[3:7] = quaternion_from_yaw(yaw)
+        can_bus[7:9] = (a, v * yr)
+        can_bus[10] = v
+        can_bus[15] = yr
+        frames.append(Frame(
+            token=tokens[f], timestamp_us=t0_us + f * 500_000, log_name=log_name, map_location=net.location,
+            scene_token=scene_token, roadblock_ids=route, traffic_lights=tuple(sim.lights[f]),
+            ego_translation=np.array([x, y, 0.0]), ego_rotation=quaternion_from_yaw(yaw),
+            ego_dynamic_state=np.array([v, 0.0, a, v * yr]), driving_command=commands[f], annotations=anns,
+            lidar_path=lidar_path, cameras={c: _camera(log_name, c, tokens[f]) for c in CAMERA_NAMES},
+            log_token=log_token, scene_name=f"log-{log_index:04d}-{scene_token}", frame_idx=f,
+            vehicle_name=vehicle_name, lidar2ego_translation=np.zeros(3),
+            lidar2ego_rotation=np.array([1.0, 0.0, 0.0, 0.0]), can_bus=can_bus,
+            sample_prev=tokens[f - 1] if f > 0 else None,
+            sample_next=tokens[f + 1] if f + 1 < len(sim.frame_steps) else None))
+    return frames, sweeps

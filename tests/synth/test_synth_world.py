@@ -1,0 +1,195 @@
+"""The synthetic world: written through the real writers, read back through the real readers."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import yaml
+
+from pipelines.core.executors import ExecutorConfig
+from pipelines.core.geometry import local_to_global
+from pipelines.core.manifest import read_manifest
+from pipelines.scenes.filters import resolve_split, scene_windows
+from pipelines.scenes.logs import list_logs, read_log
+from pipelines.scenes.maps import load_map
+from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
+from pipelines.scenes.pcd import read_pcd
+from pipelines.synth.mapwrite import drivable_union, network_layers
+from pipelines.synth.roads import NetworkConfig, build_network
+from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
+from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
+from pipelines.synth.world import WorldConfig, driving_commands, simulate_log
+
+SMALL_NET = NetworkConfig(grid_nodes_x=3, grid_nodes_y=3)
+TINY = SynthConfig(logs=3, frames_per_log=16, maps=2, seed=3, network=SMALL_NET)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth") / "root"
+    generate_world(TINY, root, ExecutorConfig(kind="serial"))
+    return root
+
+
+@pytest.fixture(scope="module")
+def sims():
+    """A few in-memory logs on one network (no I/O), with their 10 Hz traces."""
+    net = network_for("us-nv-las-vegas-strip", 11, SMALL_NET)
+    cfg = WorldConfig(frames_per_log=30, lidar=False, network=SMALL_NET)
+    return net, cfg, [simulate_log(net, cfg, np.random.default_rng([11, i])) for i in range(12)]
+
+
+def test_layout_and_splits(world):
+    assert (world / "maps" / "nuplan-maps-v1.0.json").is_file()
+    logs = list_logs(world / "navsim_logs" / "synth")
+    assert [p.stem for p in logs] == sorted(log_name(i, 16) for i in range(3))
+    assert logs[0].stem == "2026.01.01.00.00.00_synth-000_00000_00015"
+    tts = world / "splits" / "train_test_split"
+    body = yaml.safe_load((tts / "synth_train.yaml").read_text())
+    assert body == {"defaults": [{"scene_filter": "synth_train"}], "data_split": "synth"}
+    filt = yaml.safe_load((tts / "scene_filter" / "synth_train.yaml").read_text())
+    assert filt["_target_"] == "navsim.common.dataclasses.SceneFilter" and filt["_convert_"] == "all"
+    assert (filt["num_history_frames"], filt["num_future_frames"], filt["frame_interval"], filt["has_route"]) == (4, 10, 1, True)
+    test = yaml.safe_load((tts / "scene_filter" / "synth_test.yaml").read_text())
+    assert set(filt["log_names"]).isdisjoint(test["log_names"])
+    assert len(filt["log_names"]) + len(test["log_names"]) == 3 and len(test["log_names"]) == 1
+    split = resolve_split("synth_train", world)
+    n = sum(len(scene_windows(read_log(p), split.scene_filter)) for p in list_logs(split.log_dir, split.scene_filter.log_names))
+    assert n == 2 * (16 - 14 + 1)
+    assert read_manifest(world, stage="synth").counts["logs"] == 3
+
+
+def test_frames_have_every_key(world):
+    log = read_log(list_logs(world / "navsim_logs" / "synth")[0])
+    assert np.all(np.diff(log.timestamps_us) == 500_000)
+    for f in log.frames:
+        assert len(f.token) == 16 and int(f.token, 16) >= 0
+        assert set(f.cameras) == set(CAMERA_NAMES)
+        assert all(c.data_path.endswith(".jpg") and c.intrinsics.shape == (3, 3) for c in f.cameras.values())
+        assert f.driving_command.sum() == 1
+        assert f.roadblock_ids == log.frames[0].roadblock_ids and len(f.roadblock_ids) >= 1
+        assert set(f.annotations.names) <= set(KNOWN_NAMES)
+        assert (world / "sensor_blobs" / "synth" / f.lidar_path).is_file()
+
+
+def test_determinism_independent_of_workers(world, tmp_path):
+    other = tmp_path / "again"
+    generate_world(TINY, other, ExecutorConfig(kind="process", workers=2))
+    for sub in ("navsim_logs", "sensor_blobs", "splits"):
+        a = sorted(p.relative_to(world) for p in (world / sub).rglob("*") if p.is_file())
+        b = sorted(p.relative_to(other) for p in (other / sub).rglob("*") if p.is_file())
+        assert a == b
+        for rel in a:
+            assert (world / rel).read_bytes() == (other / rel).read_bytes(), rel
+    la = network_layers(build_network("us-ma-boston", SMALL_NET, np.random.default_rng(5)))
+    lb = network_layers(build_network("us-ma-boston", SMALL_NET, np.random.default_rng(5)))
+    for name in la:
+        assert np.array_equal(la[name].fids, lb[name].fids)
+        assert all(shapely.equals_exact(g, h, 0.0) for g, h in zip(la[name].geometries, lb[name].geometries))
+
+
+def test_map_loads_with_consistent_lane_graph(world):
+    for loc in ("us-nv-las-vegas-strip", "us-ma-boston"):
+        m = load_map(world / "maps", loc)
+        net = network_for(loc, TINY.seed, SMALL_NET)
+        conns = [ln for ln in net.lanes.values() if ln.kind == "connector"]
+        assert conns
+        for c in conns:
+            lc = m.lane_connector(c.fid)
+            (src,), (dst,) = lc.incoming_ids, lc.outgoing_ids
+            a, b = m.lane(src), m.lane(dst)
+            assert np.hypot(*(lc.discrete_path[0, :2] - a.discrete_path[-1, :2])) < 0.05
+            assert np.hypot(*(lc.discrete_path[-1, :2] - b.discrete_path[0, :2])) < 0.05
+            assert str(c.fid) in a.outgoing_ids and str(c.fid) in b.incoming_ids
+            assert lc.has_traffic_light == c.lit
+        inter = shapely.union_all([i.polygon for i in net.intersections.values()])
+        uncovered = shapely.difference(shapely.union_all([c.polygon() for c in conns]), inter).area
+        assert uncovered < 1.0
+        for rb in net.roadblocks.values():
+            if rb.kind == "roadblock":
+                lanes = m.roadblock(rb.fid)
+                assert [int(x) for x in lanes.interior_ids] == sorted(rb.lane_fids)
+
+
+def test_expert_is_kinematically_plausible(sims):
+    net, cfg, results = sims
+    drivable = drivable_union(net).buffer(0.3)
+    shapely.prepare(drivable)
+    for sim in results:
+        e = sim.ego  # (T, 6) x, y, yaw, v, a, yaw_rate at 10 Hz
+        v, a, yr = e[:, 3], e[:, 4], e[:, 5]
+        assert v.min() >= 0.0
+        assert -4.05 <= a.min() and a.max() <= 2.4
+        assert np.abs(np.diff(a) / 0.1).max() <= 5.0 + 1e-6
+        assert np.abs(yr).max() <= 0.95
+        step = np.diff(e[:, :2], axis=0)
+        moving = np.hypot(*step.T) > 0.3
+        motion = np.arctan2(step[:, 1], step[:, 0])
+        dh = np.angle(np.exp(1j * (motion - e[:-1, 2])))
+        assert np.abs(dh[moving]).max() < 0.15
+        corners = np.array([[EGO_FRONT_M, 0.5 * EGO_WIDTH_M, 0], [EGO_FRONT_M, -0.5 * EGO_WIDTH_M, 0],
+                            [-EGO_REAR_M, 0.5 * EGO_WIDTH_M, 0], [-EGO_REAR_M, -0.5 * EGO_WIDTH_M, 0]])
+        for pose in e[::5, :3]:
+            pts = local_to_global(corners, pose)[:, :2]
+            assert shapely.contains_xy(drivable, pts[:, 0], pts[:, 1]).all(), pose
+
+
+def test_red_lights_obeyed(sims):
+    net, cfg, results = sims
+    checked = 0
+    for sim in results:
+        lanes = sim.ego_lane
+        for i in range(1, len(lanes)):
+            ln = net.lanes[int(lanes[i])]
+            if lanes[i] != lanes[i - 1] and ln.kind == "connector" and ln.lit:
+                checked += 1
+                t = (cfg.warmup_s / cfg.sim_dt_s + i) * cfg.sim_dt_s
+                assert not net.light_state(ln.fid, t)[0], (ln.fid, t)
+    assert checked > 0
+
+
+def test_driving_commands_cover_turns(sims):
+    net, cfg, results = sims
+    total = np.sum([driving_commands(s, cfg).sum(axis=0) for s in results], axis=0)
+    assert total[0] > 0 and total[1] > 0 and total[2] > 0
+
+
+def test_tracks_are_stable(world):
+    log = read_log(list_logs(world / "navsim_logs" / "synth")[1])
+    seen: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = {}
+    for k, f in enumerate(log.frames):
+        a = f.annotations
+        assert len(set(a.track_tokens)) == len(a)
+        glob = local_to_global(a.boxes[:, [0, 1, 6]], f.ego_pose)
+        c, s = np.cos(f.ego_yaw), np.sin(f.ego_yaw)
+        vel = np.stack([c * a.velocity_3d[:, 0] - s * a.velocity_3d[:, 1],
+                        s * a.velocity_3d[:, 0] + c * a.velocity_3d[:, 1]], 1)
+        for tok, g, v in zip(a.track_tokens, glob, vel):
+            seen.setdefault(tok, []).append((k, g, v))
+    multi = [t for t in seen.values() if len(t) > 3]
+    assert multi
+    for track in multi:
+        for (k0, g0, v0), (k1, g1, v1) in zip(track, track[1:]):
+            if k1 == k0 + 1:  # moved about as its velocity says
+                assert np.hypot(*(g1[:2] - g0[:2] - 0.25 * (v0 + v1))) < 1.0
+
+
+def test_point_clouds_hit_boxes(world):
+    log = read_log(list_logs(world / "navsim_logs" / "synth")[0])
+    hits = 0
+    for f in log.frames[:6]:
+        pts = read_pcd(world / "sensor_blobs" / "synth" / f.lidar_path)
+        assert pts.dtype == np.float32 and pts.shape[0] == 6 and 3000 < pts.shape[1] < 25000
+        assert np.all(np.isfinite(pts)) and pts[2].min() > -0.2
+        for b in f.annotations.boxes:
+            if np.hypot(b[0], b[1]) > 30:
+                continue
+            c, s = np.cos(b[6]), np.sin(b[6])
+            dx, dy = pts[0] - b[0], pts[1] - b[1]
+            lx, ly = c * dx + s * dy, -s * dx + c * dy
+            inside = (np.abs(lx) < b[3] / 2 + 0.1) & (np.abs(ly) < b[4] / 2 + 0.1) & (pts[2] > 0.2) & (pts[2] < b[2] + b[5] / 2 + 0.1)
+            hits += int(inside.any())
+    assert hits > 0
