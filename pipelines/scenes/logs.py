@@ -291,10 +291,39 @@ def frame_to_dict(frame: Frame) -> dict[str, Any]:
     return d
 
 
+class _Numpy1CompatPickler(pickle.Pickler):
+    """Pickler whose numpy objects reference only module paths that numpy 1.x and numpy 2 share.
+
+    NAVSIM pins numpy 1.23, which has no `numpy._core`; numpy 2 pickles arrays through
+    `numpy._core.*` functions. Here an array is stored as `numpy.ndarray(shape, dtype, buffer)` and a
+    numpy scalar as `numpy.<type>(value)` (both classes live in `numpy` under either version), so a log
+    written under numpy 2 loads under numpy 1.x, as real OpenScene logs (pickled with numpy 1.x) do.
+    """
+
+    def reducer_override(self, obj: Any) -> Any:
+        if type(obj) is np.ndarray:
+            if obj.dtype.hasobject:
+                if obj.ndim == 1:
+                    return np.array, (obj.tolist(), object)
+                return NotImplemented
+            arr = np.ascontiguousarray(obj)
+            return np.ndarray, (arr.shape, arr.dtype, bytearray(arr.tobytes()))
+        if isinstance(obj, np.generic) and not isinstance(obj, np.void):
+            return type(obj), (obj.item(),)
+        return NotImplemented
+
+
+def dumps_numpy1_compatible(obj: Any) -> bytes:
+    """Pickle (protocol 5, as OpenScene) so that numpy 1.x and numpy 2 can both load the result."""
+    buffer = io.BytesIO()
+    _Numpy1CompatPickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buffer.getvalue()
+
+
 def write_log(path: str | Path, log: Log | Sequence[Frame]) -> Path:
-    """Write a log pickle atomically (highest protocol, as OpenScene does); returns the path."""
+    """Write a log pickle atomically (protocol 5, loadable under numpy 1.x and 2); returns the path."""
     frames = log.frames if isinstance(log, Log) else tuple(log)
-    payload = pickle.dumps([frame_to_dict(f) for f in frames], protocol=pickle.HIGHEST_PROTOCOL)
+    payload = dumps_numpy1_compatible([frame_to_dict(f) for f in frames])
     with atomic_path(path) as tmp:
         tmp.write_bytes(payload)
     return Path(path)

@@ -116,3 +116,17 @@ def test_list_logs_sorted_and_filtered(fixture_log, tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     assert [p.stem for p in list_logs(tmp_path)] == ["a", "b", "c"]
     assert [p.stem for p in list_logs(tmp_path, ["c", "zzz"])] == ["c"]
+
+
+def test_written_pickles_use_numpy1_module_paths(fixture_log, tmp_path):
+    """NAVSIM pins numpy 1.23 (no numpy._core): what we write must reference numpy.core only."""
+    import pickletools
+
+    out = write_log(tmp_path / "x.pkl", read_log(fixture_log))
+    data = out.read_bytes()
+    assert b"numpy._core" not in data
+    modules = {arg for op, arg, _ in pickletools.genops(data) if isinstance(arg, str) and arg.startswith("numpy")}
+    assert modules == {"numpy"}, modules
+    again = load_frame_dicts(out)
+    assert again[3]["ego2global_translation"].flags.writeable
+    assert read_log(out).frames[3].token == "3117be3416acbba3"
