@@ -70,7 +70,8 @@ def _candidates(human: np.ndarray, speed: float) -> np.ndarray:
 
 
 def test_scores_match_navsim(world):
-    import lzma  # noqa: F401  (navsim's cache loader uses it)
+    import lzma
+    import pickle
     import navsim
     from hydra.utils import instantiate
     from navsim.common.dataclasses import Scene, SensorConfig, Trajectory
@@ -103,7 +104,7 @@ def test_scores_match_navsim(world):
     else:
         params = OmegaConf.load(cfg_dir / "pdm_scoring" / "default_scoring_parameters.yaml")
         simulator, scorer, policy = instantiate(params.simulator), instantiate(params.scorer), None
-        processor = MetricCacheProcessor(None, True)
+        processor = MetricCacheProcessor(world / "navsim_metric_cache", True)  # v1.1 always writes the file
 
     ours_cfg = get_config(version)
     mismatches: list[str] = []
@@ -119,6 +120,9 @@ def test_scores_match_navsim(world):
                                                num_future_frames=10, sensor_config=SensorConfig.build_no_sensors())
             scenario = NavSimScenario(scene, map_root=str(world / "maps"), map_version="nuplan-maps-v1.0")
             mc = processor.compute_metric_cache(scenario)
+            if version == "v1":  # v1.1 returns the index entry of the lzma pickle it wrote
+                with lzma.open(mc.file_name, "rb") as fh:
+                    mc = pickle.load(fh)
             ctx = build_context(w, nmap, MetricCacheConfig(version))
             cands = _candidates(w.future_trajectory(8), float(np.hypot(*log.ego_velocity[w.current_index])))
             ours = score_trajectories(ctx, cands, 0.5, ours_cfg)
