@@ -281,25 +281,42 @@ def map_index_of(context: ScoringContext) -> MapIndex:
 
 
 def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
-                       poly_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       poly_mask: np.ndarray, order: np.ndarray | None = None,
+                       any_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """All (point, polygon) pairs with the point strictly inside the polygon.
 
     Args:
         xy: (N, 2) points.
         polygons: (D,) prepared polygons; bounds: (D, 4).
         poly_mask: (D,) which polygons to test.
+        order: (N,) argsort of xy[:, 0] if already known (reused across layers).
+        any_only: only "inside some polygon" matters: a point found inside one polygon is not tested
+            against the others (each point is then reported once).
     Returns:
         point indices (P,), polygon indices (P,).
     """
     pts_out, poly_out = [], []
-    x, y = xy[:, 0], xy[:, 1]
+    if order is None:
+        order = np.argsort(xy[:, 0], kind="stable")
+    xs = xy[order, 0]
+    ys = xy[order, 1]
+    done = np.zeros(len(xs), dtype=bool) if any_only else None
     for d in np.nonzero(poly_mask)[0]:
         b = bounds[d]
-        cand = np.nonzero((x >= b[0]) & (x <= b[2]) & (y >= b[1]) & (y <= b[3]))[0]
-        if len(cand) == 0:
+        i0, i1 = np.searchsorted(xs, b[0], side="left"), np.searchsorted(xs, b[2], side="right")
+        if i0 == i1:
             continue
-        inside = shapely.contains_xy(polygons[d], x[cand], y[cand])
-        sel = cand[inside]
+        yy = ys[i0:i1]
+        keep = (yy >= b[1]) & (yy <= b[3])
+        if done is not None:
+            keep &= ~done[i0:i1]
+        sub = np.nonzero(keep)[0]
+        if len(sub) == 0:
+            continue
+        inside = shapely.contains_xy(polygons[d], xs[i0:i1][sub], yy[sub])
+        if done is not None:
+            done[i0 + sub[inside]] = True
+        sel = order[i0 + sub[inside]]
         pts_out.append(sel)
         poly_out.append(np.full(len(sel), d, dtype=np.int64))
     if not pts_out:
@@ -307,7 +324,8 @@ def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
     return np.concatenate(pts_out), np.concatenate(poly_out)
 
 
-def points_in_layer(xy: np.ndarray, map_index: MapIndex, layer_mask: np.ndarray) -> np.ndarray:
+def points_in_layer(xy: np.ndarray, map_index: MapIndex, layer_mask: np.ndarray,
+                    order: np.ndarray | None = None) -> np.ndarray:
     """Whether each point is strictly inside any polygon of a layer (`is_in_layer`).
 
     Args:
@@ -318,7 +336,7 @@ def points_in_layer(xy: np.ndarray, map_index: MapIndex, layer_mask: np.ndarray)
     out = np.zeros(len(xy), dtype=bool)
     if len(xy) == 0:
         return out
-    pi, _ = points_in_polygons(xy, map_index.polygons, map_index.bounds, layer_mask)
+    pi, _ = points_in_polygons(xy, map_index.polygons, map_index.bounds, layer_mask, order, any_only=True)
     out[pi] = True
     return out
 
@@ -348,12 +366,15 @@ def ego_areas(coords: np.ndarray, map_index: MapIndex) -> EgoAreas:
     centers = coords[:, :, 4].reshape(-1, 2)
     d = len(map_index.polygons)
     # corners in drivable polygons: a corner counts if inside any
-    pi, _ = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_drivable)
+    corner_order = np.argsort(corners[:, 0], kind="stable")
+    center_order = np.argsort(centers[:, 0], kind="stable")
+    pi, _ = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_drivable, corner_order,
+                               any_only=True)
     corner_in = np.zeros(len(corners), dtype=bool)
     corner_in[pi] = True
     non_drivable = ~corner_in.reshape(k, t, 4).all(axis=-1)
     # corners in lane polygons: per (pose, polygon) corner counts
-    pi, di = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_lane)
+    pi, di = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_lane, corner_order)
     if len(pi):
         key = (pi // 4) * d + di
         uk, counts = np.unique(key, return_counts=True)
@@ -364,8 +385,8 @@ def ego_areas(coords: np.ndarray, map_index: MapIndex) -> EgoAreas:
         multiple = (n_polys > 1) & ~all4
     else:
         multiple = np.zeros(n_pose, dtype=bool)
-    on_route = points_in_layer(centers, map_index, map_index.is_route)
-    in_inter = points_in_layer(centers, map_index, map_index.is_intersection)
+    on_route = points_in_layer(centers, map_index, map_index.is_route, center_order)
+    in_inter = points_in_layer(centers, map_index, map_index.is_intersection, center_order)
     return EgoAreas(
         multiple_lanes=multiple.reshape(k, t),
         non_drivable=non_drivable,
@@ -428,6 +449,134 @@ def intersecting_pairs(box_coords: np.ndarray, box_steps: np.ndarray, inst_step:
     return e[exact], inst[exact]
 
 
+# tolerance (m) of the separating-axis decision; pairs closer than this to touching go to shapely
+_SAT_EPS_M = 1e-6
+
+
+def rectangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether pairs of rectangles intersect (closed sets: touching counts), as shapely `intersects`.
+
+    Separating-axis test on the 4 edge normals, in coordinates relative to the first corner of `a`.
+    Pairs whose separation or penetration is within _SAT_EPS_M on the deciding axis (and degenerate
+    boxes) are decided by shapely on the original coordinates, so the result equals shapely's.
+
+    Args:
+        a: (P, 4, 2) corners of rectangles (ring order, e.g. FL, RL, RR, FR).
+        b: (P, 4, 2) corners of the other rectangles.
+    Returns:
+        (P,) bool.
+    """
+    p = len(a)
+    if p == 0:
+        return np.zeros(0, dtype=bool)
+    origin = a[:, :1, :]
+    ra = a - origin
+    rb = b - origin
+    axes = np.stack([ra[:, 1] - ra[:, 0], ra[:, 2] - ra[:, 1], rb[:, 1] - rb[:, 0], rb[:, 2] - rb[:, 1]], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        axes = axes / np.sqrt(axes[..., 0] ** 2 + axes[..., 1] ** 2)[..., None]  # (P, 4, 2)
+        ax, ay = axes[:, :, None, 0], axes[:, :, None, 1]
+        pa = ra[:, None, :, 0] * ax + ra[:, None, :, 1] * ay  # (P, 4 axes, 4 corners)
+        pb = rb[:, None, :, 0] * ax + rb[:, None, :, 1] * ay
+        gap = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (P, 4) > 0: separated
+        separated = (gap > _SAT_EPS_M).any(-1)
+        overlapping = (gap < -_SAT_EPS_M).all(-1)
+    out = overlapping & ~separated
+    unsure = ~separated & ~overlapping
+    if unsure.any():
+        idx = np.nonzero(unsure)[0]
+        out[idx] = shapely.intersects(polygons_from_corners(a[idx]), polygons_from_corners(b[idx]))
+    return out
+
+
+def _step_blocks(obs: "Observation") -> tuple[np.ndarray, np.ndarray]:
+    """Instances grouped by observation step (cached on the Observation): order (M,), cuts (num_steps + 1,)."""
+    cached = obs.__dict__.get("_step_blocks")
+    if cached is None:
+        order = np.argsort(obs.obj_step, kind="stable")
+        cuts = np.searchsorted(obs.obj_step[order], np.arange(obs.num_steps + 1))
+        cached = (order, cuts)
+        object.__setattr__(obs, "_step_blocks", cached)
+    return cached
+
+
+def dense_box_hits(corners: np.ndarray, valid: np.ndarray, offsets: np.ndarray,
+                   obs: "Observation") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All (candidate, step, offset, instance) with the query box intersecting the object at step t + offset.
+
+    Filters: the bounding box of each (candidate, observation step)'s query boxes vs the instance boxes
+    of that step, then per-pair bounding boxes, then `rectangles_intersect` (exact, shapely semantics).
+
+    Args:
+        corners: (K, T, F, 4, 2) query box corners (ego boxes, F offsets).
+        valid: (K, T, F) which query boxes take part.
+        offsets: (F,) observation-step offset of each slot (box (k, t, f) meets objects at step t + offsets[f]).
+        obs: Observation (rectangular objects).
+    Returns:
+        k (P,), t (P,), f (P,), instance index (P,) of the intersecting pairs (unordered).
+    """
+    empty = np.zeros(0, np.int64)
+    k_n, t_n, f_n = valid.shape
+    if len(obs.obj_step) == 0 or not valid.any():
+        return empty, empty, empty, empty
+    c0, c1, c2, c3 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :], corners[..., 3, :]
+    lo = np.minimum(np.minimum(c0, c1), np.minimum(c2, c3))  # (K, T, F, 2)
+    hi = np.maximum(np.maximum(c0, c1), np.maximum(c2, c3))
+    # per (candidate, observation step): bounding box of the query boxes that meet that step
+    n_s = int(obs.num_steps)
+    step_lo = np.full((k_n, n_s, 2), np.inf)
+    step_hi = np.full((k_n, n_s, 2), -np.inf)
+    vm = valid[..., None]
+    for f in range(f_n):
+        off = int(offsets[f])
+        n = min(t_n, n_s - off)
+        if n <= 0:
+            continue
+        sl = slice(off, off + n)
+        step_lo[:, sl] = np.minimum(step_lo[:, sl], np.where(vm[:, :n, f], lo[:, :n, f], np.inf))
+        step_hi[:, sl] = np.maximum(step_hi[:, sl], np.where(vm[:, :n, f], hi[:, :n, f], -np.inf))
+    ob = obs.obj_bounds
+    os_ = obs.obj_step
+    order, cuts = _step_blocks(obs)
+    ks, ms = [], []
+    for st in range(n_s):
+        i0, i1 = cuts[st], cuts[st + 1]
+        if i0 == i1:
+            continue
+        blk = order[i0:i1]
+        b = ob[blk]  # (M_s, 4)
+        lo_s, hi_s = step_lo[:, st], step_hi[:, st]  # (K, 2)
+        near = ((b[None, :, 0] <= hi_s[:, None, 0]) & (b[None, :, 2] >= lo_s[:, None, 0])
+                & (b[None, :, 1] <= hi_s[:, None, 1]) & (b[None, :, 3] >= lo_s[:, None, 1]))  # (K, M_s)
+        r, c = np.nonzero(near)
+        if len(r):
+            ks.append(r)
+            ms.append(blk[c])
+    if not ks:
+        return empty, empty, empty, empty
+    kk, mm = np.concatenate(ks), np.concatenate(ms)
+    # expand over the F slots: t = step(m) - offset(f)
+    if f_n > 1:
+        kk = np.repeat(kk, f_n)
+        mm = np.repeat(mm, f_n)
+        ff = np.tile(np.arange(f_n), len(kk) // f_n)
+    else:
+        ff = np.zeros(len(kk), np.int64)
+    tt = os_[mm] - offsets[ff]
+    ok = (tt >= 0) & (tt < t_n)
+    kk, mm, ff, tt = kk[ok], mm[ok], ff[ok], tt[ok]
+    ok = valid[kk, tt, ff]
+    kk, mm, ff, tt = kk[ok], mm[ok], ff[ok], tt[ok]
+    if len(kk) == 0:
+        return empty, empty, empty, empty
+    blo, bhi = lo[kk, tt, ff], hi[kk, tt, ff]
+    ibx = ob[mm]
+    ok = (ibx[:, 0] <= bhi[:, 0]) & (ibx[:, 2] >= blo[:, 0]) & (ibx[:, 1] <= bhi[:, 1]) & (ibx[:, 3] >= blo[:, 1])
+    kk, mm, ff, tt = kk[ok], mm[ok], ff[ok], tt[ok]
+    hit = rectangles_intersect(corners[kk, tt, ff], obs.obj_corners[mm])
+    return kk[hit], tt[hit], ff[hit], mm[hit]
+
+
 def _relative_angle(ego_xy: np.ndarray, ego_heading: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
     """arccos of the angle between the ego heading and ego -> target (nuPlan get_agent_relative_angle).
 
@@ -466,16 +615,14 @@ def no_at_fault_collisions(states: np.ndarray, coords: np.ndarray, areas: EgoAre
         nc (K,) in {0, 0.5, 1}; red_prefix_hit (K,) bool.
     """
     k, t = states.shape[:2]
-    steps = np.broadcast_to(np.arange(t), (k, t)).reshape(-1)
-    e, m = intersecting_pairs(coords[:, :, :4].reshape(-1, 4, 2), np.minimum(steps, obs.num_steps - 1),
-                              obs.obj_step, obs.obj_bounds, obs.obj_polygons, obs.num_steps)
+    valid = np.broadcast_to((np.arange(t) < obs.num_steps)[None, :, None], (k, t, 1))
+    kk, tt, _, m = dense_box_hits(coords[:, :, None, :4], valid, np.zeros(1, np.int64), obs)
     nc = np.ones(k, dtype=np.float64)
     red_hit = np.zeros(k, dtype=bool)
-    if len(e) == 0:
+    if len(kk) == 0:
         return nc, red_hit
-    e, m = e[steps[e] < obs.num_steps], m[steps[e] < obs.num_steps]
+    e = kk * t + tt
     u = obs.obj_track[m]
-    kk, tt = e // t, e % t
     red_hit[kk[obs.track_red_prefix[u]]] = True
     keep = ~obs.track_skip[u]
     e, m, u, kk, tt = e[keep], m[keep], u[keep], kk[keep], tt[keep]
@@ -547,10 +694,12 @@ def raw_progress(coords: np.ndarray, map_index: MapIndex) -> np.ndarray:
     Returns:
         (K,) metres.
     """
-    pts = shapely.points(np.stack([coords[:, 0, 4], coords[:, -1, 4]], axis=1))  # (K, 2)
+    # the start centres are usually one point (all proposals start from the initial state): project once
+    start, inv = np.unique(coords[:, 0, 4], axis=0, return_inverse=True)
     with np.errstate(invalid="ignore"):
-        s = shapely.line_locate_point(map_index.centerline, pts)
-    return np.clip(s[:, 1] - s[:, 0], 0.0, None)
+        s0 = shapely.line_locate_point(map_index.centerline, shapely.points(start))[inv.reshape(-1)]
+        s1 = shapely.line_locate_point(map_index.centerline, shapely.points(coords[:, -1, 4]))
+    return np.clip(s1 - s0, 0.0, None)
 
 
 def time_to_collision(states: np.ndarray, coords: np.ndarray, areas: EgoAreas, obs: Observation,
@@ -574,20 +723,15 @@ def time_to_collision(states: np.ndarray, coords: np.ndarray, areas: EgoAreas, o
     proj = coords[:, :n_t, None, :4] + dxy[:, :n_t, None, None, :] * delta_t[None, None, :, None, None]
     # (K, n_t, F, 4, 2); only boxes of moving ego are relevant (speed < threshold is skipped)
     moving = speed[:, :n_t] >= config.ttc_stopped_speed_mps  # (K, n_t)
-    kk, tt, ff = np.nonzero(np.broadcast_to(moving[:, :, None], (k, n_t, len(offsets))))
-    obs_step = tt + offsets[ff]
-    ok = obs_step < obs.num_steps
-    kk, tt, ff, obs_step = kk[ok], tt[ok], ff[ok], obs_step[ok]
-    e, m = intersecting_pairs(proj[kk, tt, ff], obs_step, obs.obj_step, obs.obj_bounds, obs.obj_polygons,
-                              obs.num_steps)
-    if len(e) == 0:
+    valid = moving[:, :, None] & ((np.arange(n_t)[:, None] + offsets[None, :]) < obs.num_steps)[None]
+    pk, pt, pf, m = dense_box_hits(proj, valid, offsets, obs)
+    if len(pk) == 0:
         return ttc
     u = obs.obj_track[m]
     keep = ~obs.track_skip[u]
-    e, m, u = e[keep], m[keep], u[keep]
-    if len(e) == 0:
+    pk, pt, pf, m, u = pk[keep], pt[keep], pf[keep], m[keep], u[keep]
+    if len(pk) == 0:
         return ttc
-    pk, pt, pf = kk[e], tt[e], ff[e]
     first = _first_per_group(pk * (len(obs.track_speed) + 1) + u, pt, pf)
     pk, pt, m = pk[first], pt[first], m[first]
     st = states[pk, pt]

@@ -356,15 +356,18 @@ def score_trajectories(
     if use_filter:
         refs.append(_human_reference(context, config))
     states = simulate(context.initial_state, np.concatenate(refs, axis=0), config)  # (1 + K [+1], 41, 11)
-    sub_all = score_states(context, states[: 1 + k], config, history=True)
+    # every sub-metric but EP is per proposal, so the human row is scored in the same batch; its EP and HC
+    # (1 in NAVSIM's single-proposal, history-free filter run) are never filtered and are not used
+    sub_all = score_states(context, states, config, history=True)
     # EP: per candidate, normalised against {PDM-Closed, candidate}
-    masked = sub_all.progress_m * sub_all.multiplicative_metrics_prod
+    masked = sub_all.progress_m[: 1 + k] * sub_all.multiplicative_metrics_prod[: 1 + k]
     z = np.maximum(masked[0], masked[1:])
-    agent = sub_all.take(slice(1, None))
+    agent = sub_all.take(slice(1, 1 + k))
     agent = dataclasses.replace(
         agent, ego_progress=normalize_progress(agent.progress_m, agent.multiplicative_metrics_prod, z, config))
     if use_filter:
-        human = _score_human_states(context, states[1 + k:], config)
+        human = sub_all.take(slice(1 + k, None))
+        human = dataclasses.replace(human, ego_progress=np.ones(1), history_comfort=np.ones(1))
         agent = apply_human_filter(agent, human)
     if config.version == "v2" and previous_states is not None:
         shift = None

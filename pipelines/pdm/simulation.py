@@ -256,9 +256,12 @@ def _velocity_operator(m: int, dt: float, jerk_penalty: float) -> np.ndarray:
     (cos^2 + sin^2 = 1), so the regularised least-squares solution is a fixed linear operator.
     """
     w = _profile_design(m, dt)
+    # Upstream quirk (batch_lqr_utils `_make_banded_difference_matrix`): the -I block is *assigned* over
+    # the +I block, so the "difference" matrix is -I in its first m-2 columns with a single +1 left at
+    # (m-3, m-2). The jerk penalty therefore mostly penalises the accelerations themselves.
     band = np.zeros((m - 2, m - 1))
-    band[:, 1:] += np.eye(m - 2)
-    band[:, :-1] -= np.eye(m - 2)
+    band[:, 1:] = np.eye(m - 2)
+    band[:, :-1] = -np.eye(m - 2)
     r = np.concatenate([np.zeros((m - 2, 1)), band], axis=1)  # (m-2, m)
     op = np.linalg.pinv(w.T @ w + jerk_penalty * r.T @ r) @ w.T
     op.setflags(write=False)

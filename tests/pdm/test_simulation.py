@@ -65,7 +65,7 @@ def _reference_impl(poses, dt=0.1, jp=1e-4, cp=1e-2):
     a[:, np.repeat(np.triu(np.ones((m, m), bool), 1), 2, axis=0)] = 0
     band = np.zeros((m - 2, m - 1))
     band[:, 1:] = np.eye(m - 2)
-    band[:, :-1] -= np.eye(m - 2)
+    band[:, :-1] = -np.eye(m - 2)  # assignment, not subtraction: the upstream quirk (checked vs NAVSIM)
     r = np.concatenate([np.zeros((m - 2, 1)), band], 1)
     at = a.transpose(0, 2, 1)
     x = np.einsum("bij,bj->bi", np.linalg.pinv(at @ a + jp * r.T @ r) @ at, y)
