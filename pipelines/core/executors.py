@@ -85,6 +85,11 @@ def _run_pool(fn, tasks, workers):
                 fut.cancel()
 
 
+def _apply(fn, task):
+    """Ray task body: any picklable callable (functions, builtins, partials) applied to one task."""
+    return fn(task)
+
+
 def _run_ray(fn, tasks, config):
     try:
         import ray  # optional extra: pip install 'cddrive[ray]'
@@ -93,14 +98,14 @@ def _run_ray(fn, tasks, config):
     if not ray.is_initialized():
         ray.init(address=config.ray_address, ignore_reinit_error=True, log_to_driver=False,
                  include_dashboard=False)
-    remote = ray.remote(num_cpus=1)(fn)
+    remote = ray.remote(num_cpus=1)(_apply)
     pending = {}
     queue = list(tasks)
     limit = config.n_workers if config.ray_address is None else max(config.n_workers, 64)
     while queue or pending:
         while queue and len(pending) < limit:
             task = queue.pop(0)
-            pending[remote.remote(task)] = task
+            pending[remote.remote(fn, task)] = task
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
             task = pending.pop(ref)

@@ -89,3 +89,16 @@ def test_failures_file_round_trip(tmp_path):
     assert read_failures(tmp_path / "failures.parquet") == fails
     write_failures(tmp_path / "empty.parquet", [])
     assert read_failures(tmp_path / "empty.parquet") == []
+
+
+def test_ray_executor_when_installed():
+    """The optional Ray engine gives the same outcomes as the process pool (skipped without `cddrive[ray]`)."""
+    import math
+
+    ray = pytest.importorskip("ray")
+    try:  # a function Ray workers can import (test modules are not on their path)
+        out = dict(run_tasks(math.sqrt, [0.0, 1.0, 4.0, -1.0], ExecutorConfig(kind="ray", workers=2)))
+    finally:
+        ray.shutdown()
+    assert {k: v for k, v in out.items() if k >= 0} == {0.0: 0.0, 1.0: 1.0, 4.0: 2.0}
+    assert isinstance(out[-1.0], ValueError)
