@@ -11,6 +11,7 @@ from pipelines.core.executors import ExecutorConfig
 from pipelines.pdm.stages import MetricCacheStageConfig, cache_metrics
 from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
+from vocab.vocabulary import load_vocabulary
 
 from .console import RichProgress, handle_errors, out, print_failures, render_table
 
@@ -30,7 +31,8 @@ def cache_metrics_cmd(
     splits_dir: Optional[Path] = typer.Option(None, "--splits-dir", help="Folder holding train_test_split/."),
     scene_filter: Optional[Path] = typer.Option(None, "--scene-filter", help="Scene-filter YAML overriding the split's."),
     data_split: Optional[str] = typer.Option(None, "--data-split", help="Log folder under navsim_logs/."),
-    vocab_interval: Optional[float] = typer.Option(None, "--vocab-interval", help="Seconds between poses [0.5]."),
+    vocab_interval: Optional[float] = typer.Option(None, "--vocab-interval",
+                                                   help="Seconds between poses [the vocabulary manifest's, else 0.5]."),
     overwrite: Optional[bool] = typer.Option(None, "--overwrite", help="Redo finished shards."),
     fail_fast: Optional[bool] = typer.Option(None, "--fail-fast", help="Stop at the first failed scene."),
     executor: str = typer.Option("process", "--executor", help="process, serial or ray."),
@@ -40,15 +42,17 @@ def cache_metrics_cmd(
 ) -> None:
     """Score every vocabulary entry in every scene; print the vocabulary's upper bound and mean sub-scores."""
     toml = read_toml(config).get("cache_metrics", {}) if config else {}
-    cfg = layer_config(MetricCacheStageConfig, toml, {"benchmark": benchmark, "overwrite": overwrite,
-                                                      "fail_fast": fail_fast, "vocab_interval_s": vocab_interval})
+    vocabulary = load_vocabulary(vocab, interval_s=vocab_interval)
+    cfg = layer_config(MetricCacheStageConfig, {"vocab_interval_s": vocabulary.interval_s}, toml,
+                       {"benchmark": benchmark, "overwrite": overwrite, "fail_fast": fail_fast,
+                        "vocab_interval_s": vocab_interval})
     paths = DataPaths.resolve(data_root, maps_root, splits_dir)
     resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
                              data_split=data_split)
     cache_dir = cache_dir or out_dir / "metric_cache"
-    result = cache_metrics(resolved, paths.maps_root, cache_dir, vocab, out_dir, cfg,
+    result = cache_metrics(resolved, paths.maps_root, cache_dir, vocabulary.poses, out_dir, cfg,
                            executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
-                           progress=RichProgress(unit="logs"))
+                           progress=RichProgress(unit="logs"), vocab_source=str(vocabulary.path))
     render_targets(result, resolved.name, cfg.benchmark)
 
 

@@ -97,12 +97,14 @@ def pipeline(
     built = run_build_vocab(expert, vocab_dir, bcfg, progress=RichProgress("steps"))
     render_build_vocab(built, bcfg)
 
-    mcfg = layer_config(MetricCacheStageConfig, {"benchmark": pcfg.benchmark}, toml.get("cache_metrics"))
+    mcfg = layer_config(MetricCacheStageConfig, {"benchmark": pcfg.benchmark,
+                                                 "vocab_interval_s": built.vocabulary.interval_s},
+                        toml.get("cache_metrics"))
     targets_split = resolve_split(pcfg.targets_split, root)
     targets_dir = base / f"targets_{mcfg.benchmark}"
     err.print(f"[4/4] cache-metrics ({mcfg.benchmark}): {targets_split.name} x {built.vocabulary.K} entries "
               f"-> {targets_dir}")
     targets = cache_metrics(targets_split, maps_root, base / f"metric_cache_{mcfg.benchmark}",
-                            built.vocabulary_path, targets_dir, mcfg, executor=executor,
-                            progress=RichProgress(unit="logs"))
+                            built.vocabulary.poses, targets_dir, mcfg, executor=executor,
+                            progress=RichProgress(unit="logs"), vocab_source=str(built.vocabulary_path))
     render_targets(targets, targets_split.name, mcfg.benchmark)

@@ -276,23 +276,33 @@ def subscore_columns(sub: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def load_vocabulary(path: str | Path) -> np.ndarray:
-    """A vocabulary `.npy` of shape (K, n, 3), finite."""
+def check_pose_array(poses: np.ndarray, source: str) -> np.ndarray:
+    """Validate candidate poses (K, n, 3) shared by every scene (a vocabulary or a `.npy` to score).
+
+    Raises:
+        InvalidTrajectoryError: wrong shape or NaN/inf poses (naming the entries).
+    """
+    poses = np.asarray(poses)
+    if poses.ndim != 3 or poses.shape[-1] != 3 or poses.shape[0] < 1:
+        raise InvalidTrajectoryError(f"trajectories {source} have shape {poses.shape}", expected="(K, n, 3)",
+                                     fix="pass local (x, y, heading) poses, K entries of n poses")
+    if not np.all(np.isfinite(poses)):
+        bad = np.unique(np.nonzero(~np.isfinite(poses))[0])[:5]
+        raise InvalidTrajectoryError(f"trajectories {source} have NaN/inf poses (entries {bad.tolist()} ...)",
+                                     fix="rebuild or clean the file")
+    return poses.astype(np.float64)
+
+
+def load_pose_array(path: str | Path) -> np.ndarray:
+    """A plain `.npy` of candidate poses (K, n, 3), finite."""
     path = Path(path)
     if not path.is_file():
-        raise MissingDataError(f"vocabulary {path} does not exist", fix="run `cddrive build-vocab` first")
+        raise MissingDataError(f"trajectory file {path} does not exist")
     try:
-        vocab = np.load(path, allow_pickle=False)
+        poses = np.load(path, allow_pickle=False)
     except ValueError as exc:
         raise DataFormatError(f"{path} is not a plain .npy array: {exc}", expected="(K, n, 3) float") from exc
-    if vocab.ndim != 3 or vocab.shape[-1] != 3 or vocab.shape[0] < 1:
-        raise InvalidTrajectoryError(f"vocabulary {path} has shape {vocab.shape}", expected="(K, n, 3)",
-                                     fix="pass local (x, y, heading) poses, K entries of n poses")
-    if not np.all(np.isfinite(vocab)):
-        bad = np.unique(np.nonzero(~np.isfinite(vocab))[0])[:5]
-        raise InvalidTrajectoryError(f"vocabulary {path} has NaN/inf poses (entries {bad.tolist()} ...)",
-                                     fix="rebuild the vocabulary")
-    return vocab.astype(np.float64)
+    return check_pose_array(poses, str(path))
 
 
 def _finite(token: str, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -329,14 +339,14 @@ class _TargetTask:
     shard: str
     out_dir: str
     version: str
-    vocab_path: str
+    vocab: np.ndarray
     interval_s: float
 
 
 def _targets_shard(task: _TargetTask) -> tuple[str, int, list[Failure]]:
     from .config import get_config
     pdm_cfg = get_config(task.version)
-    vocab = load_vocabulary(task.vocab_path)
+    vocab = task.vocab
     shard = Shard(Path(task.shard))
     log_name = Path(task.shard).name[: -len(".scenes.arrow")]
     rows: dict[str, list] = {}
@@ -389,20 +399,22 @@ class TargetsResult:
     manifest_path: Path | None = None
 
 
-def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | Path, vocab_path: str | Path,
+def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | Path, vocab: np.ndarray,
                   out_dir: str | Path, config: MetricCacheStageConfig = MetricCacheStageConfig(),
-                  executor: ExecutorConfig = ExecutorConfig(), progress: Progress = NullProgress()
-                  ) -> TargetsResult:
+                  executor: ExecutorConfig = ExecutorConfig(), progress: Progress = NullProgress(), *,
+                  vocab_source: str = "") -> TargetsResult:
     """Build or reuse the metric cache, then score a vocabulary in every cached scene.
 
     Args:
-        vocab_path: `.npy` (K, n, 3) local poses sampled every `config.vocab_interval_s`.
+        vocab: (K, n, 3) local poses sampled every `config.vocab_interval_s` (e.g. the `poses` of
+            `vocab.vocabulary.load_vocabulary`, which the CLI uses to read vocabulary files).
+        vocab_source: where the vocabulary came from (recorded in the manifest).
         out_dir: output directory (targets/, human/, summary.json, manifest.json, failures.parquet).
     Returns:
         TargetsResult with the vocabulary upper bound and mean sub-scores.
     """
     t0 = time.perf_counter()
-    vocab = load_vocabulary(vocab_path)
+    vocab = check_pose_array(vocab, vocab_source or "vocabulary")
     cache = build_metric_cache(split, maps_root, cache_dir, config, executor, progress)
     store = MetricCacheStore(cache_dir, config.benchmark)
     out_dir = Path(out_dir)
@@ -414,7 +426,7 @@ def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | P
         target = out_dir / TARGETS_DIR / f"{log_name}.parquet"
         if not config.overwrite and target.is_file() and target.stat().st_mtime >= sp.stat().st_mtime:
             continue
-        tasks.append(_TargetTask(str(sp), str(out_dir), config.benchmark, str(vocab_path), config.vocab_interval_s))
+        tasks.append(_TargetTask(str(sp), str(out_dir), config.benchmark, vocab, config.vocab_interval_s))
     failures: list[Failure] = []
     progress.start(len(tasks), f"scoring {vocab.shape[0]} entries")
     try:
@@ -432,7 +444,7 @@ def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | P
     summary = summarize_targets(out_dir)
     write_json_atomic(out_dir / SUMMARY_NAME, summary)
     manifest = write_manifest(out_dir, TARGETS_STAGE, config,
-                              inputs={"cache_dir": str(cache_dir), "vocab": str(vocab_path), "split": split.name},
+                              inputs={"cache_dir": str(cache_dir), "vocab": vocab_source, "split": split.name},
                               dims={"benchmark": config.benchmark, "K": int(vocab.shape[0]),
                                     "n": int(vocab.shape[1]), "interval_s": config.vocab_interval_s},
                               counts={"scenes": summary["n_scenes"], "failures": len(cache.failures + failures)})
@@ -514,7 +526,7 @@ def read_trajectories(path: str | Path) -> tuple[dict[str, tuple[list[str], np.n
     if not path.exists():
         raise MissingDataError(f"trajectory file {path} does not exist")
     if path.suffix == ".npy":
-        return None, load_vocabulary(path)
+        return None, load_pose_array(path)
     table = pq.read_table(path)
     for col in ("token", "poses"):
         if col not in table.column_names:

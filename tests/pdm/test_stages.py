@@ -58,10 +58,8 @@ def test_missing_map_is_recorded_per_scene(split, tmp_path):
 def test_cache_metrics_targets_and_upper_bound(split, fixture_root, tmp_path):
     t = np.arange(1, 9) * 0.5
     vocab = np.stack([np.stack([v * t, np.zeros(8), np.zeros(8)], axis=-1) for v in (0.0, 5.0, 10.0)])
-    vpath = tmp_path / "vocab.npy"
-    np.save(vpath, vocab)
     out = tmp_path / "targets"
-    res = stages.cache_metrics(split, fixture_root / "maps", tmp_path / "cache", vpath, out,
+    res = stages.cache_metrics(split, fixture_root / "maps", tmp_path / "cache", vocab, out,
                                stages.MetricCacheStageConfig("v2"), SERIAL)
     table = stages.read_targets(out)
     assert table.num_rows == 2 * 3
