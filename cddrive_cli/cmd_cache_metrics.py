@@ -13,6 +13,7 @@ from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.vocabulary import load_vocabulary
 
+from . import options as opt
 from .console import RichProgress, handle_errors, out, print_failures, render_table
 
 app = typer.Typer()
@@ -21,23 +22,23 @@ app = typer.Typer()
 @app.command("cache-metrics")
 @handle_errors
 def cache_metrics_cmd(
-    split: str = typer.Option(..., "--split", help="Split name (navtrain, navtest, mini, ...) or a YAML."),
+    split: str = opt.SPLIT,
     vocab: Path = typer.Option(..., "--vocab", help="Vocabulary .npy of shape (K, n, 3), local poses."),
     out_dir: Path = typer.Option(..., "--out", help="Output directory for targets/, human/, summary.json."),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache directory [<out>/metric_cache]."),
     benchmark: Optional[str] = typer.Option(None, "--benchmark", help="v1 (PDMS) or v2 (EPDMS) [v2]."),
-    data_root: Optional[Path] = typer.Option(None, "--data-root", help="OpenScene data root [$OPENSCENE_DATA_ROOT]."),
-    maps_root: Optional[Path] = typer.Option(None, "--maps-root", help="nuPlan maps root [$NUPLAN_MAPS_ROOT]."),
-    splits_dir: Optional[Path] = typer.Option(None, "--splits-dir", help="Folder holding train_test_split/."),
-    scene_filter: Optional[Path] = typer.Option(None, "--scene-filter", help="Scene-filter YAML overriding the split's."),
-    data_split: Optional[str] = typer.Option(None, "--data-split", help="Log folder under navsim_logs/."),
+    data_root: Optional[Path] = opt.DATA_ROOT,
+    maps_root: Optional[Path] = opt.MAPS_ROOT,
+    splits_dir: Optional[Path] = opt.SPLITS_DIR,
+    scene_filter: Optional[Path] = opt.SCENE_FILTER,
+    data_split: Optional[str] = opt.DATA_SPLIT,
     vocab_interval: Optional[float] = typer.Option(None, "--vocab-interval",
                                                    help="Seconds between poses [the vocabulary manifest's, else 0.5]."),
     overwrite: Optional[bool] = typer.Option(None, "--overwrite", help="Redo finished shards."),
     fail_fast: Optional[bool] = typer.Option(None, "--fail-fast", help="Stop at the first failed scene."),
-    executor: str = typer.Option("process", "--executor", help="process, serial or ray."),
-    workers: int = typer.Option(0, "--workers", help="Parallel workers (0 = one per core)."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (with --executor ray)."),
+    executor: str = opt.EXECUTOR,
+    workers: int = opt.WORKERS,
+    ray_address: Optional[str] = opt.RAY_ADDRESS,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [cache_metrics] section sets defaults."),
 ) -> None:
     """Score every vocabulary entry in every scene; print the vocabulary's upper bound and mean sub-scores."""

@@ -12,6 +12,7 @@ from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.extract import ExtractConfig, run_extract
 
+from . import options as opt
 from .console import RichProgress, handle_errors, out, print_failures, render_table
 
 app = typer.Typer()
@@ -20,18 +21,19 @@ app = typer.Typer()
 @app.command("extract")
 @handle_errors
 def extract(
-    split: str = typer.Option(..., "--split", help="Split name (navtrain, navtest, mini, synth_train ...) or a YAML."),
+    split: str = opt.SPLIT,
     out_path: Path = typer.Option(..., "--out", help="x.parquet (one file) or a directory (shard files)."),
-    data_root: Optional[Path] = typer.Option(None, "--data-root", help="OpenScene data root [$OPENSCENE_DATA_ROOT]."),
-    splits_dir: Optional[Path] = typer.Option(None, "--splits-dir", help="Folder holding train_test_split/."),
-    scene_filter: Optional[Path] = typer.Option(None, "--scene-filter", help="Scene-filter YAML overriding the split's."),
-    data_split: Optional[str] = typer.Option(None, "--data-split", help="Log folder under navsim_logs/."),
+    data_root: Optional[Path] = opt.DATA_ROOT,
+    splits_dir: Optional[Path] = opt.SPLITS_DIR,
+    scene_filter: Optional[Path] = opt.SCENE_FILTER,
+    data_split: Optional[str] = opt.DATA_SPLIT,
     num_poses: Optional[int] = typer.Option(None, "--num-poses", help="Future poses per scene [8]."),
     skip_bad: Optional[bool] = typer.Option(None, "--skip-bad/--fail-fast",
                                             help="Record bad logs/scenes in the failures file and go on."),
     shard_rows: Optional[int] = typer.Option(None, "--shard-rows", help="Rows per shard file (directory output)."),
-    executor: str = typer.Option("process", "--executor", help="process, serial or ray."),
-    workers: int = typer.Option(0, "--workers", help="Parallel workers (0 = one per core)."),
+    executor: str = opt.EXECUTOR,
+    workers: int = opt.WORKERS,
+    ray_address: Optional[str] = opt.RAY_ADDRESS,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [extract] section sets defaults."),
 ) -> None:
     """Write one row per scene token: 8 future poses in the current rear-axle frame, history, ego state."""
@@ -40,7 +42,8 @@ def extract(
     paths = DataPaths.resolve(data_root, None, splits_dir)
     resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
                              data_split=data_split)
-    result = run_extract(resolved, out_path, cfg, executor=ExecutorConfig(kind=executor, workers=workers),
+    result = run_extract(resolved, out_path, cfg,
+                         executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
                          progress=RichProgress(unit="logs"))
     rows = [("scenes", result.n_scenes), ("logs", result.n_logs), ("failures", len(result.failures))]
     rows += [(f"command {name}", count) for name, count in result.command_counts.items()]
