@@ -49,6 +49,10 @@ HUMAN_DIR = "human"
 SUMMARY_NAME = "summary.json"
 TARGETS_STAGE = "cache-metrics"
 SCORE_STAGE = "score"
+#: v2 one-stage EC pairing (run_pdm_score_one_stage): a frame follows the previous scene of its log when
+#: their start times are at most 0.55 s apart; the first frame of a run has no EC (null, weight 0).
+EC_MAX_GAP_US = 550_000
+EC_COLUMN = "two_frame_extended_comfort"
 
 
 @dataclass(frozen=True)
@@ -567,7 +571,7 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
     """
     t0 = time.perf_counter()
     from .config import get_config
-    from .scorer import score_trajectories
+    from .scorer import score_trajectories, simulate_trajectories
     per_token, shared = read_trajectories(traj_path)
     stage_cfg = MetricCacheStageConfig(benchmark=config.benchmark, fail_fast=config.fail_fast)
     cache = build_metric_cache(split, maps_root, cache_dir, stage_cfg, executor, progress)
@@ -583,6 +587,10 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
     if not tokens:
         raise EmptySelectionError(f"no scene of {traj_path} is in split {split.name}",
                                   fix="score on the split the trajectories were made for")
+    order = {t: i for i, t in enumerate(store.tokens())}
+    tokens = sorted(tokens, key=order.__getitem__)  # cache order: by log, then time
+    with_ec = config.benchmark == "v2"
+    previous: dict[str, tuple[int, dict[str, int], np.ndarray]] = {}  # log -> (t0, name index, states)
     cols: dict[str, list] = {"token": [], "candidate": []}
     progress.start(len(tokens), "scoring")
     try:
@@ -591,10 +599,21 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
             names, poses = (per_token[t] if per_token is not None
                             else ([str(i) for i in range(len(shared))], shared))
             try:
-                sub = subscore_columns(score_trajectories(ctx, poses, config.interval_s, pdm_cfg))
+                prev_states, prev_t0 = None, None
+                if with_ec:
+                    prev = previous.get(ctx.log_name)
+                    if prev is not None and 0 < ctx.t0_us - prev[0] <= EC_MAX_GAP_US and \
+                            all(n in prev[1] for n in names):
+                        prev_states, prev_t0 = prev[2][[prev[1][n] for n in names]], prev[0]
+                    states = simulate_trajectories(ctx, poses, config.interval_s, pdm_cfg)
+                    previous[ctx.log_name] = (ctx.t0_us, {n: i for i, n in enumerate(names)}, states)
+                sub = subscore_columns(score_trajectories(ctx, poses, config.interval_s, pdm_cfg,
+                                                          previous_states=prev_states, previous_t0_us=prev_t0))
                 for name, arr in sub.items():
                     if not np.all(np.isfinite(arr)):
                         raise DataFormatError(f"scene {t}: non-finite {name} from the scorer")
+                if with_ec and EC_COLUMN not in sub:  # first frame of a run: EC undefined (null), weight 0
+                    sub[EC_COLUMN] = np.full(len(names), np.nan)
             except CddriveError as exc:
                 failures.append(Failure.from_exception(SCORE_STAGE, t, exc))
                 if config.fail_fast:
@@ -605,13 +624,14 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
             cols["token"].extend([t] * len(names))
             cols["candidate"].extend(names)
             for name, arr in sub.items():
-                cols.setdefault(name, []).extend(arr.tolist())
+                cols.setdefault(name, []).extend(None if np.isnan(v) else v for v in arr.tolist())
     finally:
         progress.stop()
     out_path = Path(out_path)
     _write_parquet(out_path, cols, {"token": pa.string(), "candidate": pa.string()})
     fpath = write_failures(out_path.with_name(out_path.stem + ".failures.parquet"), failures)
-    means = {n: float(np.mean(v)) for n, v in cols.items() if n not in ("token", "candidate") and v}
+    means = {n: float(np.mean([x for x in v if x is not None])) for n, v in cols.items()
+             if n not in ("token", "candidate") and any(x is not None for x in v)}
     write_json_atomic(out_path.with_name(out_path.stem + ".summary.json"),
                       {"n_scenes": len(set(cols["token"])), "n_rows": len(cols["token"]), "means": means,
                        "benchmark": config.benchmark})

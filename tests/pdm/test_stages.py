@@ -96,3 +96,26 @@ def test_score_file_npy_and_parquet(split, fixture_root, tmp_path):
     assert res2.n_rows == 2 and any("unknowntoken0000" in f.item for f in res2.failures)
     out = pq.read_table(tmp_path / "scores2.parquet").to_pylist()
     assert [r["candidate"] for r in out] == ["a", "b"]
+
+
+def test_score_file_pairs_consecutive_frames_for_ec(fixture_root, tmp_path):
+    """v2 one-stage: each frame's EC compares its candidate with the same candidate 0.5 s earlier; the first
+    frame of a log has no predecessor (EC null, 14-weight score)."""
+    logs = tmp_path / "navsim_logs" / "mini"
+    logs.mkdir(parents=True)
+    for p in (fixture_root / "navsim_logs" / "mini").glob("*.pkl"):
+        shutil.copy(p, logs / p.name)
+    consecutive = ("3117be3416acbba3", "1ad9b974c7ee29d6", "ec1119b75b6c2527")
+    split = Split("mini", "mini", logs, SceneFilter(frame_interval=1, tokens=consecutive), "test")
+    t = np.arange(1, 9) * 0.5
+    np.save(tmp_path / "cv.npy", np.stack([np.stack([10 * t, np.zeros(8), np.zeros(8)], axis=-1)]))
+    res = stages.score_file(split, fixture_root / "maps", tmp_path / "cache", tmp_path / "cv.npy",
+                            tmp_path / "s.parquet", stages.ScoreConfig("v2"), SERIAL)
+    rows = {r["token"]: r for r in pq.read_table(tmp_path / "s.parquet").to_pylist()}
+    assert rows[consecutive[0]]["two_frame_extended_comfort"] is None
+    assert rows[consecutive[1]]["two_frame_extended_comfort"] == 1.0  # the same straight cruise, 0.5 s later
+    assert rows[consecutive[2]]["two_frame_extended_comfort"] == 1.0
+    assert res.means["two_frame_extended_comfort"] == 1.0
+    v1 = stages.score_file(split, fixture_root / "maps", tmp_path / "cache1", tmp_path / "cv.npy",
+                           tmp_path / "s1.parquet", stages.ScoreConfig("v1"), SERIAL)
+    assert "two_frame_extended_comfort" not in v1.means and "comfort" in v1.means
