@@ -8,8 +8,11 @@ shared/spec/navsim-metrics.md sections 2.2-2.4 and 3.1-3.7:
   raw progress, TTC (its own ignore set, t outer / offset inner), LK.
 The sequential ignore-set loops of upstream reduce to "the first (step[, offset]) at which a track
 touches the ego decides": all intersecting (k, t, object) pairs are found at once (numpy bounding-box
-prefilter, then shapely `intersects`), sorted, and only each (candidate, track)'s first pair is
-classified. Geometry: global frame, metres, radians. Returned scores are (K,) float64.
+prefilters, then an exact separating-axis rectangle test that hands near-touching pairs to shapely
+`intersects`), sorted, and only each (candidate, track)'s first pair is classified. LK's distance to
+the centerline is a grid-bucketed point-to-segment distance, shapely `dwithin` deciding points within
+1e-7 m of the threshold. Every shortcut returns exactly what the shapely predicate would.
+Geometry: global frame, metres, radians. Returned scores are (K,) float64.
 """
 from __future__ import annotations
 
@@ -47,16 +50,19 @@ def ego_coords(states: np.ndarray, config: PDMConfig) -> np.ndarray:
     """
     veh = config.vehicle
     h = states[..., StateIndex.HEADING]
-    center = states[..., :2] + np.stack([veh.rear_axle_to_center_m * np.cos(h),
-                                         veh.rear_axle_to_center_m * np.sin(h)], axis=-1)
+    c, s = np.cos(h), np.sin(h)
+    c90, s90 = np.cos(h + np.pi / 2.0), np.sin(h + np.pi / 2.0)
+    out = np.empty(h.shape + (5, 2))
+    cx = states[..., 0] + veh.rear_axle_to_center_m * c
+    cy = states[..., 1] + veh.rear_axle_to_center_m * s
     hl, hw = veh.half_length_m, veh.half_width_m
-    return np.stack([
-        _translate_lon_lat(center, h, hl, hw),
-        _translate_lon_lat(center, h, -hl, hw),
-        _translate_lon_lat(center, h, -hl, -hw),
-        _translate_lon_lat(center, h, hl, -hw),
-        center,
-    ], axis=-2)
+    # the arithmetic of _translate_lon_lat, with the trigonometry shared by the four corners
+    for i, (lon, lat) in enumerate(((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))):
+        out[..., i, 0] = cx + (lat * c90 + lon * c)
+        out[..., i, 1] = cy + (lat * s90 + lon * s)
+    out[..., 4, 0] = cx
+    out[..., 4, 1] = cy
+    return out
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -276,6 +282,130 @@ def map_index_of(context: ScoringContext) -> MapIndex:
 
 
 # --------------------------------------------------------------------------------------------------
+# point-to-polyline distance threshold (exact: shapely dwithin decides the borderline points)
+# --------------------------------------------------------------------------------------------------
+
+# points whose float distance is within this of the threshold are decided by shapely
+_DIST_EPS_M = 1e-7
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentGrid:
+    """Polyline segments bucketed on a uniform grid for "distance <= radius" queries.
+
+    Every segment is registered in each cell its bounding box, grown by radius_m (+ a margin),
+    overlaps; a point farther than radius_m from every segment of its cell is farther from the line.
+
+    Attributes (S segments, nx * ny cells, E registrations):
+        origin (2,) grid corner; cell_m; nx, ny; radius_m; starts (nx * ny + 1,) CSR offsets into
+        seg (E,) segment indices; a (S, 2), b (S, 2) segment end points.
+    """
+
+    origin: np.ndarray
+    cell_m: float
+    nx: int
+    ny: int
+    radius_m: float
+    starts: np.ndarray
+    seg: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+
+def build_segment_grid(vertices: np.ndarray, radius_m: float, cell_m: float = 1.0,
+                       max_cells: int = 4_000_000) -> SegmentGrid:
+    """Bucket the segments of a polyline (C, 2) for `points_near_polyline` with this radius."""
+    v = np.asarray(vertices, dtype=np.float64)[:, :2]
+    a, b = v[:-1], v[1:]
+    grow = radius_m + 1e-3  # margin >> rounding of the cell arithmetic
+    lo = np.minimum(a, b) - grow
+    hi = np.maximum(a, b) + grow
+    origin = lo.min(axis=0) if len(lo) else np.zeros(2)
+    extent = (hi.max(axis=0) - origin) if len(hi) else np.ones(2)
+    cell = float(cell_m)
+    while (extent[0] / cell + 1) * (extent[1] / cell + 1) > max_cells:
+        cell *= 2.0
+    nx, ny = int(extent[0] // cell) + 1, int(extent[1] // cell) + 1
+    i0 = np.floor((lo - origin) / cell).astype(np.int64)
+    i1 = np.floor((hi - origin) / cell).astype(np.int64)
+    i0 = np.clip(i0, 0, [nx - 1, ny - 1])
+    i1 = np.clip(i1, 0, [nx - 1, ny - 1])
+    wx, wy = i1[:, 0] - i0[:, 0] + 1, i1[:, 1] - i0[:, 1] + 1
+    cnt = wx * wy
+    seg = np.repeat(np.arange(len(a)), cnt)
+    local = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    cx = i0[seg, 0] + local % wx[seg]
+    cy = i0[seg, 1] + local // wx[seg]
+    key = cy * nx + cx
+    order = np.argsort(key, kind="stable")
+    starts = np.searchsorted(key[order], np.arange(nx * ny + 1))
+    return SegmentGrid(origin=origin, cell_m=cell, nx=nx, ny=ny, radius_m=float(radius_m), starts=starts,
+                       seg=seg[order], a=a, b=b)
+
+
+def points_near_polyline(xy: np.ndarray, line: shapely.LineString, grid: SegmentGrid) -> np.ndarray:
+    """Whether each point is within grid.radius_m of the polyline (shapely `dwithin` semantics: <=).
+
+    Point-to-segment distances over the segments of each point's grid cell; points within _DIST_EPS_M
+    of the threshold are decided by shapely, so the result equals `shapely.dwithin(line, points, r)`.
+
+    Args:
+        xy: (N, 2) points.
+        line: the polyline as a (prepared) LineString.
+        grid: its SegmentGrid.
+    Returns:
+        (N,) bool.
+    """
+    n = len(xy)
+    out = np.zeros(n, dtype=bool)
+    if n == 0 or len(grid.a) == 0:
+        return out
+    cell = np.floor((xy - grid.origin) / grid.cell_m)
+    inside = (cell[:, 0] >= 0) & (cell[:, 0] < grid.nx) & (cell[:, 1] >= 0) & (cell[:, 1] < grid.ny)
+    pts = np.nonzero(inside)[0]
+    key = cell[pts, 1].astype(np.int64) * grid.nx + cell[pts, 0].astype(np.int64)
+    s0 = grid.starts[key]
+    cnt = grid.starts[key + 1] - s0
+    has = cnt > 0
+    pts, s0, cnt = pts[has], s0[has], cnt[has]
+    if len(pts) == 0:
+        return out
+    pi = np.repeat(pts, cnt)
+    si = grid.seg[np.repeat(s0 - np.cumsum(cnt) + cnt, cnt) + np.arange(cnt.sum())]
+    a, b, p = grid.a[si], grid.b[si], xy[pi]
+    v = b - a
+    w = p - a
+    len2 = v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(len2 > 0.0, (w[:, 0] * v[:, 0] + w[:, 1] * v[:, 1]) / len2, 0.0)
+    r = np.clip(r, 0.0, 1.0)
+    dx = w[:, 0] - r * v[:, 0]
+    dy = w[:, 1] - r * v[:, 1]
+    d = np.sqrt(dx * dx + dy * dy)
+    rad = grid.radius_m
+    sure = np.zeros(n, dtype=bool)
+    sure[pi[d < rad - _DIST_EPS_M]] = True
+    close = np.zeros(n, dtype=bool)
+    close[pi[np.abs(d - rad) <= _DIST_EPS_M]] = True
+    unsure = close & ~sure
+    out |= sure
+    if unsure.any():
+        idx = np.nonzero(unsure)[0]
+        out[idx] = shapely.dwithin(line, shapely.points(xy[idx]), rad)
+    return out
+
+
+def centerline_grid(map_index: "MapIndex", radius_m: float) -> SegmentGrid:
+    """The (cached) SegmentGrid of a MapIndex's centerline for a radius."""
+    cache = map_index.__dict__.setdefault("_segment_grids", {})
+    grid = cache.get(radius_m)
+    if grid is None:
+        grid = build_segment_grid(shapely.get_coordinates(map_index.centerline), radius_m)
+        cache[radius_m] = grid
+    return grid
+
+
+# --------------------------------------------------------------------------------------------------
 # point-in-polygon (strict interior: shapely contains_xy / STRtree 'within' semantics)
 # --------------------------------------------------------------------------------------------------
 
@@ -297,7 +427,7 @@ def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
     """
     pts_out, poly_out = [], []
     if order is None:
-        order = np.argsort(xy[:, 0], kind="stable")
+        order = np.argsort(xy[:, 0])
     xs = xy[order, 0]
     ys = xy[order, 1]
     done = np.zeros(len(xs), dtype=bool) if any_only else None
@@ -366,8 +496,8 @@ def ego_areas(coords: np.ndarray, map_index: MapIndex) -> EgoAreas:
     centers = coords[:, :, 4].reshape(-1, 2)
     d = len(map_index.polygons)
     # corners in drivable polygons: a corner counts if inside any
-    corner_order = np.argsort(corners[:, 0], kind="stable")
-    center_order = np.argsort(centers[:, 0], kind="stable")
+    corner_order = np.argsort(corners[:, 0])  # any order of equal keys gives the same pairs
+    center_order = np.argsort(centers[:, 0])
     pi, _ = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_drivable, corner_order,
                                any_only=True)
     corner_in = np.zeros(len(corners), dtype=bool)
@@ -400,55 +530,6 @@ def ego_areas(coords: np.ndarray, map_index: MapIndex) -> EgoAreas:
 # --------------------------------------------------------------------------------------------------
 
 
-def intersecting_pairs(box_coords: np.ndarray, box_steps: np.ndarray, inst_step: np.ndarray,
-                       inst_bounds: np.ndarray, inst_polygons: np.ndarray,
-                       num_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """All (box, instance) pairs at the same step whose polygons intersect (shapely `intersects`).
-
-    A bounding-box overlap test per step (touching boxes kept) selects the candidates; shapely decides.
-
-    Args:
-        box_coords: (E, 4, 2) query box corners (ring order FL, RL, RR, FR).
-        box_steps: (E,) observation step of each box.
-        inst_step (M,), inst_bounds (M, 4), inst_polygons (M,): instances.
-        num_steps: observation steps.
-    Returns:
-        box indices (P,), instance indices (P,).
-    """
-    empty = np.zeros(0, np.int64)
-    if len(inst_step) == 0 or len(box_coords) == 0:
-        return empty, empty
-    bb = _bounds_of_corners(box_coords)  # (E, 4)
-    box_order = np.argsort(box_steps, kind="stable")
-    box_cuts = np.searchsorted(box_steps[box_order], np.arange(num_steps + 1))
-    inst_order = np.argsort(inst_step, kind="stable")
-    inst_cuts = np.searchsorted(inst_step[inst_order], np.arange(num_steps + 1))
-    es, ms = [], []
-    for s in range(num_steps):
-        b0, b1 = box_cuts[s], box_cuts[s + 1]
-        i0, i1 = inst_cuts[s], inst_cuts[s + 1]
-        if b0 == b1 or i0 == i1:
-            continue
-        bi = box_order[b0:b1]
-        ii = inst_order[i0:i1]
-        b = bb[bi]
-        ib = inst_bounds[ii]
-        hit = ((ib[None, :, 0] <= b[:, None, 2]) & (ib[None, :, 2] >= b[:, None, 0])
-               & (ib[None, :, 1] <= b[:, None, 3]) & (ib[None, :, 3] >= b[:, None, 1]))
-        r, c = np.nonzero(hit)
-        if len(r):
-            es.append(bi[r])
-            ms.append(ii[c])
-    if not es:
-        return empty, empty
-    e = np.concatenate(es)
-    inst = np.concatenate(ms)
-    ue, inv = np.unique(e, return_inverse=True)
-    polys = polygons_from_corners(box_coords[ue])
-    exact = shapely.intersects(polys[inv], inst_polygons[inst])
-    return e[exact], inst[exact]
-
-
 # tolerance (m) of the separating-axis decision; pairs closer than this to touching go to shapely
 _SAT_EPS_M = 1e-6
 
@@ -459,6 +540,7 @@ def rectangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Separating-axis test on the 4 edge normals, in coordinates relative to the first corner of `a`.
     Pairs whose separation or penetration is within _SAT_EPS_M on the deciding axis (and degenerate
     boxes) are decided by shapely on the original coordinates, so the result equals shapely's.
+    Computed on (corner, pair) planes so every operation runs over the P pairs at once.
 
     Args:
         a: (P, 4, 2) corners of rectangles (ring order, e.g. FL, RL, RR, FR).
@@ -469,18 +551,30 @@ def rectangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     p = len(a)
     if p == 0:
         return np.zeros(0, dtype=bool)
-    origin = a[:, :1, :]
-    ra = a - origin
-    rb = b - origin
-    axes = np.stack([ra[:, 1] - ra[:, 0], ra[:, 2] - ra[:, 1], rb[:, 1] - rb[:, 0], rb[:, 2] - rb[:, 1]], axis=1)
+    at = np.ascontiguousarray(np.moveaxis(a, 0, -1))  # (4, 2, P)
+    bt = np.ascontiguousarray(np.moveaxis(b, 0, -1))
+    ox, oy = at[0, 0], at[0, 1]
+    ax_ = at[:, 0] - ox  # (4, P) relative coordinates
+    ay_ = at[:, 1] - oy
+    bx_ = bt[:, 0] - ox
+    by_ = bt[:, 1] - oy
+    separated = np.zeros(p, dtype=bool)
+    overlapping = np.ones(p, dtype=bool)
     with np.errstate(invalid="ignore", divide="ignore"):
-        axes = axes / np.sqrt(axes[..., 0] ** 2 + axes[..., 1] ** 2)[..., None]  # (P, 4, 2)
-        ax, ay = axes[:, :, None, 0], axes[:, :, None, 1]
-        pa = ra[:, None, :, 0] * ax + ra[:, None, :, 1] * ay  # (P, 4 axes, 4 corners)
-        pb = rb[:, None, :, 0] * ax + rb[:, None, :, 1] * ay
-        gap = np.maximum(pb.min(-1) - pa.max(-1), pa.min(-1) - pb.max(-1))  # (P, 4) > 0: separated
-        separated = (gap > _SAT_EPS_M).any(-1)
-        overlapping = (gap < -_SAT_EPS_M).all(-1)
+        for xs, ys, i in ((ax_, ay_, 0), (ax_, ay_, 1), (bx_, by_, 0), (bx_, by_, 1)):
+            nx = xs[i + 1] - xs[i]
+            ny = ys[i + 1] - ys[i]
+            norm = np.sqrt(nx * nx + ny * ny)
+            nx = nx / norm
+            ny = ny / norm
+            pa = ax_ * nx + ay_ * ny  # (4, P)
+            pb = bx_ * nx + by_ * ny
+            gap = np.maximum(np.minimum(np.minimum(pb[0], pb[1]), np.minimum(pb[2], pb[3]))
+                             - np.maximum(np.maximum(pa[0], pa[1]), np.maximum(pa[2], pa[3])),
+                             np.minimum(np.minimum(pa[0], pa[1]), np.minimum(pa[2], pa[3]))
+                             - np.maximum(np.maximum(pb[0], pb[1]), np.maximum(pb[2], pb[3])))
+            separated |= gap > _SAT_EPS_M
+            overlapping &= gap < -_SAT_EPS_M
     out = overlapping & ~separated
     unsure = ~separated & ~overlapping
     if unsure.any():
@@ -489,29 +583,30 @@ def rectangles_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _step_blocks(obs: "Observation") -> tuple[np.ndarray, np.ndarray]:
-    """Instances grouped by observation step (cached on the Observation): order (M,), cuts (num_steps + 1,)."""
-    cached = obs.__dict__.get("_step_blocks")
-    if cached is None:
-        order = np.argsort(obs.obj_step, kind="stable")
-        cuts = np.searchsorted(obs.obj_step[order], np.arange(obs.num_steps + 1))
-        cached = (order, cuts)
-        object.__setattr__(obs, "_step_blocks", cached)
-    return cached
+def corner_bounds(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounds of boxes: (..., 4, 2) corners -> min (..., 2), max (..., 2)."""
+    c0, c1, c2, c3 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :], corners[..., 3, :]
+    return (np.minimum(np.minimum(c0, c1), np.minimum(c2, c3)),
+            np.maximum(np.maximum(c0, c1), np.maximum(c2, c3)))
 
 
-def dense_box_hits(corners: np.ndarray, valid: np.ndarray, offsets: np.ndarray,
-                   obs: "Observation") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All (candidate, step, offset, instance) with the query box intersecting the object at step t + offset.
+def dense_box_hits(corners: np.ndarray, valid: np.ndarray, offsets: np.ndarray, obs: "Observation",
+                   shift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All (candidate, step, slot, instance) with the query box intersecting the object at step t + offset.
 
-    Filters: the bounding box of each (candidate, observation step)'s query boxes vs the instance boxes
-    of that step, then per-pair bounding boxes, then `rectangles_intersect` (exact, shapely semantics).
+    Query box (k, t, f) = corners[k, t] + shift[k, t, f] (the ego box translated per slot; the translated
+    boxes are only formed for the final pairs). Filters: the bounding box of all query boxes meeting an
+    observation step vs each instance of that step, then the bounding box of each (candidate, observation
+    step)'s query boxes vs the surviving instances (one (C, K) comparison), then per-pair bounding boxes,
+    then `rectangles_intersect` (exact, shapely semantics). The bounds of a translated box are the
+    translated bounds exactly (rounding is monotonic), so no filter drops a pair shapely would keep.
 
     Args:
-        corners: (K, T, F, 4, 2) query box corners (ego boxes, F offsets).
+        corners: (K, T, 4, 2) query box corners (ego boxes).
         valid: (K, T, F) which query boxes take part.
         offsets: (F,) observation-step offset of each slot (box (k, t, f) meets objects at step t + offsets[f]).
         obs: Observation (rectangular objects).
+        shift: (K, T, F, 2) translation of each slot's box (None: F = 1, no translation).
     Returns:
         k (P,), t (P,), f (P,), instance index (P,) of the intersecting pairs (unordered).
     """
@@ -519,42 +614,47 @@ def dense_box_hits(corners: np.ndarray, valid: np.ndarray, offsets: np.ndarray,
     k_n, t_n, f_n = valid.shape
     if len(obs.obj_step) == 0 or not valid.any():
         return empty, empty, empty, empty
-    c0, c1, c2, c3 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :], corners[..., 3, :]
-    lo = np.minimum(np.minimum(c0, c1), np.minimum(c2, c3))  # (K, T, F, 2)
-    hi = np.maximum(np.maximum(c0, c1), np.maximum(c2, c3))
-    # per (candidate, observation step): bounding box of the query boxes that meet that step
+    base_lo, base_hi = corner_bounds(corners)  # (K, T, 2)
+    if shift is None:
+        lo, hi = base_lo[:, :, None], base_hi[:, :, None]  # (K, T, 1, 2)
+    else:
+        lo, hi = base_lo[:, :, None] + shift, base_hi[:, :, None] + shift  # (K, T, F, 2)
+    # per (candidate, observation step): bounding box of the query boxes that meet that step, as (S, K)
     n_s = int(obs.num_steps)
-    step_lo = np.full((k_n, n_s, 2), np.inf)
-    step_hi = np.full((k_n, n_s, 2), -np.inf)
-    vm = valid[..., None]
+    step_b = np.empty((4, n_s, k_n))  # xmin, ymin, xmax, ymax
+    step_b[:2] = np.inf
+    step_b[2:] = -np.inf
     for f in range(f_n):
         off = int(offsets[f])
         n = min(t_n, n_s - off)
         if n <= 0:
             continue
-        sl = slice(off, off + n)
-        step_lo[:, sl] = np.minimum(step_lo[:, sl], np.where(vm[:, :n, f], lo[:, :n, f], np.inf))
-        step_hi[:, sl] = np.maximum(step_hi[:, sl], np.where(vm[:, :n, f], hi[:, :n, f], -np.inf))
+        v = valid[:, :n, f].T  # (n, K)
+        for j, (arr, fill, op) in enumerate(((lo, np.inf, np.minimum), (hi, -np.inf, np.maximum))):
+            for a in range(2):
+                tgt = step_b[2 * j + a, off:off + n]
+                op(tgt, np.where(v, arr[:, :n, f, a].T, fill), out=tgt)
     ob = obs.obj_bounds
     os_ = obs.obj_step
-    order, cuts = _step_blocks(obs)
-    ks, ms = [], []
-    for st in range(n_s):
-        i0, i1 = cuts[st], cuts[st + 1]
-        if i0 == i1:
-            continue
-        blk = order[i0:i1]
-        b = ob[blk]  # (M_s, 4)
-        lo_s, hi_s = step_lo[:, st], step_hi[:, st]  # (K, 2)
-        near = ((b[None, :, 0] <= hi_s[:, None, 0]) & (b[None, :, 2] >= lo_s[:, None, 0])
-                & (b[None, :, 1] <= hi_s[:, None, 1]) & (b[None, :, 3] >= lo_s[:, None, 1]))  # (K, M_s)
-        r, c = np.nonzero(near)
-        if len(r):
-            ks.append(r)
-            ms.append(blk[c])
-    if not ks:
+    # instances near any query box of their step (union over candidates)
+    cand = np.nonzero((os_ >= 0) & (os_ < n_s))[0]
+    s_c = os_[cand]
+    b = ob[cand]
+    ok = ((b[:, 0] <= step_b[2].max(axis=1)[s_c]) & (b[:, 2] >= step_b[0].min(axis=1)[s_c])
+          & (b[:, 1] <= step_b[3].max(axis=1)[s_c]) & (b[:, 3] >= step_b[1].min(axis=1)[s_c]))
+    cand = cand[ok]
+    if len(cand) == 0:
         return empty, empty, empty, empty
-    kk, mm = np.concatenate(ks), np.concatenate(ms)
+    s_c = os_[cand]
+    b = ob[cand].T[..., None]  # (4, C, 1)
+    near = b[0] <= step_b[2][s_c]  # (C, K): row gathers
+    near &= b[2] >= step_b[0][s_c]
+    near &= b[1] <= step_b[3][s_c]
+    near &= b[3] >= step_b[1][s_c]
+    cc, kk = np.nonzero(near)
+    if len(kk) == 0:
+        return empty, empty, empty, empty
+    mm = cand[cc]
     # expand over the F slots: t = step(m) - offset(f)
     if f_n > 1:
         kk = np.repeat(kk, f_n)
@@ -569,11 +669,15 @@ def dense_box_hits(corners: np.ndarray, valid: np.ndarray, offsets: np.ndarray,
     kk, mm, ff, tt = kk[ok], mm[ok], ff[ok], tt[ok]
     if len(kk) == 0:
         return empty, empty, empty, empty
-    blo, bhi = lo[kk, tt, ff], hi[kk, tt, ff]
+    fi = ff if shift is not None else np.zeros_like(ff)
+    blo, bhi = lo[kk, tt, fi], hi[kk, tt, fi]
     ibx = ob[mm]
     ok = (ibx[:, 0] <= bhi[:, 0]) & (ibx[:, 2] >= blo[:, 0]) & (ibx[:, 1] <= bhi[:, 1]) & (ibx[:, 3] >= blo[:, 1])
     kk, mm, ff, tt = kk[ok], mm[ok], ff[ok], tt[ok]
-    hit = rectangles_intersect(corners[kk, tt, ff], obs.obj_corners[mm])
+    boxes = corners[kk, tt]  # (P, 4, 2)
+    if shift is not None:
+        boxes = boxes + shift[kk, tt, ff][:, None, :]
+    hit = rectangles_intersect(boxes, obs.obj_corners[mm])
     return kk[hit], tt[hit], ff[hit], mm[hit]
 
 
@@ -616,7 +720,7 @@ def no_at_fault_collisions(states: np.ndarray, coords: np.ndarray, areas: EgoAre
     """
     k, t = states.shape[:2]
     valid = np.broadcast_to((np.arange(t) < obs.num_steps)[None, :, None], (k, t, 1))
-    kk, tt, _, m = dense_box_hits(coords[:, :, None, :4], valid, np.zeros(1, np.int64), obs)
+    kk, tt, _, m = dense_box_hits(coords[:, :, :4], valid, np.zeros(1, np.int64), obs)
     nc = np.ones(k, dtype=np.float64)
     red_hit = np.zeros(k, dtype=bool)
     if len(kk) == 0:
@@ -679,10 +783,22 @@ def traffic_light_compliance(coords: np.ndarray, obs: Observation, red_prefix_hi
     tlc = np.where(red_prefix_hit, 0.0, 1.0)
     if len(obs.red_step) == 0:
         return tlc
-    steps = np.broadcast_to(np.arange(t), (k, t)).reshape(-1)
-    e, _ = intersecting_pairs(coords[:, :, :4].reshape(-1, 4, 2), steps, obs.red_step, obs.red_bounds,
-                              obs.red_polygons, max(obs.num_steps, t, int(obs.red_step.max()) + 1))
-    tlc[e // t] = 0.0
+    # the ego boxes of step s are coords[:, s]: bounding-box test of every red instance against the K boxes
+    # of its step at once (touching kept), shapely decides the surviving pairs
+    rs = np.nonzero((obs.red_step >= 0) & (obs.red_step < t))[0]
+    if len(rs) == 0:
+        return tlc
+    lo, hi = corner_bounds(coords[:, :, :4])  # (K, T, 2)
+    st = obs.red_step[rs]
+    rb = obs.red_bounds[rs]  # (R, 4)
+    l, h = lo[:, st], hi[:, st]  # (K, R, 2)
+    near = ((rb[None, :, 0] <= h[..., 0]) & (rb[None, :, 2] >= l[..., 0])
+            & (rb[None, :, 1] <= h[..., 1]) & (rb[None, :, 3] >= l[..., 1]))
+    kk, ri = np.nonzero(near)
+    if len(kk) == 0:
+        return tlc
+    hit = shapely.intersects(polygons_from_corners(coords[kk, st[ri], :4]), obs.red_polygons[rs[ri]])
+    tlc[kk[hit]] = 0.0
     return tlc
 
 
@@ -720,11 +836,11 @@ def time_to_collision(states: np.ndarray, coords: np.ndarray, areas: EgoAreas, o
     h = states[..., StateIndex.HEADING]
     dxy = np.stack([np.cos(h) * speed, np.sin(h) * speed], axis=-1)  # (K, T, 2)
     delta_t = offsets.astype(np.float64) * config.dt_s  # (F,)
-    proj = coords[:, :n_t, None, :4] + dxy[:, :n_t, None, None, :] * delta_t[None, None, :, None, None]
-    # (K, n_t, F, 4, 2); only boxes of moving ego are relevant (speed < threshold is skipped)
+    # (K, n_t, F) projected boxes = ego box + dxy * delta_t; only boxes of moving ego are relevant
+    shift = dxy[:, :n_t, None, :] * delta_t[None, None, :, None]  # (K, n_t, F, 2)
     moving = speed[:, :n_t] >= config.ttc_stopped_speed_mps  # (K, n_t)
     valid = moving[:, :, None] & ((np.arange(n_t)[:, None] + offsets[None, :]) < obs.num_steps)[None]
-    pk, pt, pf, m = dense_box_hits(proj, valid, offsets, obs)
+    pk, pt, pf, m = dense_box_hits(coords[:, :n_t, :4], valid, offsets, obs, shift)
     if len(pk) == 0:
         return ttc
     u = obs.obj_track[m]
@@ -759,8 +875,8 @@ def lane_keeping(coords: np.ndarray, areas: EgoAreas, map_index: MapIndex, confi
     """
     k, t = coords.shape[:2]
     center = coords[:, :, 4].reshape(-1, 2)
-    near = shapely.dwithin(map_index.centerline, shapely.points(center),
-                           config.lane_keeping_deviation_limit_m).reshape(k, t)
+    grid = centerline_grid(map_index, config.lane_keeping_deviation_limit_m)
+    near = points_near_polyline(center, map_index.centerline, grid).reshape(k, t)
     deviates = ~near
     need = int(np.ceil(config.lane_keeping_horizon_window_s / config.dt_s))
     run = np.zeros(k, dtype=np.int64)

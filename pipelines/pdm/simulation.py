@@ -10,7 +10,9 @@ Reproduces, restated (spec shared/spec/navsim-metrics.md sections 1.2-1.8):
 
 Frames and units: global frame, metres, radians, integer microseconds for times. States use the
 11-column StateIndex layout of pipelines.pdm.context. Only the loop over the 40 simulation steps is
-a Python loop; everything is vectorised over candidates K.
+a Python loop; everything is vectorised over candidates K. The same least-squares and LQR quantities
+are computed in cheaper exact forms: the curvature fit as a tridiagonal system in the curvatures, the
+lateral horizon rollout in closed form from weighted sums of the horizon curvatures.
 """
 from __future__ import annotations
 
@@ -274,6 +276,50 @@ def _integrate_profile(initial: np.ndarray, derivatives: np.ndarray, dt: float) 
     return initial[:, None] + np.concatenate([np.zeros_like(cs[:, :1]), cs], axis=-1)
 
 
+def _curvature_fit(velocity: np.ndarray, dtheta: np.ndarray, dt: float, rate_penalty: float,
+                   initial_penalty: float) -> np.ndarray:
+    """Regularised least-squares curvature profile, solved as a tridiagonal system in the curvatures.
+
+    Upstream fits x = [kappa_0, dkappa_0 .. dkappa_{M-2}] to the heading changes, dtheta_j ~ v_j dt kappa_j
+    with kappa_j = kappa_0 + dt sum_{i<j} dkappa_i, penalties initial * kappa_0^2 + rate * sum dkappa_i^2, and
+    integrates the solution. The same objective written in kappa (dkappa_i = (kappa_{i+1} - kappa_i) / dt)
+    has the tridiagonal normal matrix dt^2 diag(v^2) + initial e0 e0^T + rate / dt^2 D^T D (D: first
+    differences), solved here by the Thomas algorithm (an LDL^T factorisation; the matrix is SPD).
+
+    Args:
+        velocity: (K, M) velocity profile v_j.
+        dtheta: (K, M) heading change of pose j -> j + 1.
+        dt: profile step (s).
+        rate_penalty, initial_penalty: the curvature-rate and initial-curvature penalties.
+    Returns:
+        (K, M) curvature kappa_j (1/m).
+    """
+    k, m = velocity.shape
+    off = -rate_penalty / (dt * dt)  # off-diagonal of rate / dt^2 D^T D
+    diag = dt * dt * velocity * velocity
+    lap = np.full(m, -2.0 * off)
+    lap[0] = lap[-1] = -off
+    diag = diag + lap[None, :]
+    diag[:, 0] += initial_penalty
+    rhs = dt * velocity * dtheta
+    # forward elimination (columns are contiguous rows of the transposed arrays)
+    d_t = np.ascontiguousarray(diag.T)
+    r_t = np.ascontiguousarray(rhs.T)
+    cp = np.empty((m, k))
+    rp = np.empty((m, k))
+    cp[0] = off / d_t[0]
+    rp[0] = r_t[0] / d_t[0]
+    for j in range(1, m):
+        den = d_t[j] - off * cp[j - 1]
+        cp[j] = off / den
+        rp[j] = (r_t[j] - off * rp[j - 1]) / den
+    kappa = np.empty((m, k))
+    kappa[m - 1] = rp[m - 1]
+    for j in range(m - 2, -1, -1):
+        kappa[j] = rp[j] - cp[j] * kappa[j + 1]
+    return np.ascontiguousarray(kappa.T)
+
+
 def reference_profiles(reference_poses: np.ndarray, config: PDMConfig) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and curvature profiles fitted to the reference poses (spec 1.7 "Reference profiles").
 
@@ -293,29 +339,96 @@ def reference_profiles(reference_poses: np.ndarray, config: PDMConfig) -> tuple[
     velocity = _integrate_profile(sol[:, 0], sol[:, 1:], dt)  # (K, M)
 
     dtheta = normalize_angle(diffs[..., 2])  # (K, M)
-    # curvature fit: A = diag(v) W; A^T A = W^T diag(v^2) W, assembled from reverse cumulative sums
-    v2_rev = np.cumsum((velocity**2)[:, ::-1], axis=1)[:, ::-1]  # S[b, i] = sum_{j>=i} v_j^2
-    vy_rev = np.cumsum((velocity * dtheta)[:, ::-1], axis=1)[:, ::-1]
-    idx = np.maximum.outer(np.arange(m), np.arange(m))
-    coef = np.full((m, m), dt**4)
-    coef[0, :] = dt**3
-    coef[:, 0] = dt**3
-    coef[0, 0] = dt**2
-    normal = v2_rev[:, idx] * coef  # (K, M, M)
-    diag = np.full(m, lqr.curvature_rate_penalty)
-    diag[0] = lqr.initial_curvature_penalty
-    normal[:, np.arange(m), np.arange(m)] += diag
-    rhs = np.empty((reference_poses.shape[0], m))
-    rhs[:, 0] = dt * vy_rev[:, 0]
-    rhs[:, 1:] = dt**2 * vy_rev[:, 1:]
-    sol_k = np.linalg.solve(normal, rhs[..., None])[..., 0]  # (K, M)
-    curvature = _integrate_profile(sol_k[:, 0], sol_k[:, 1:], dt)
+    curvature = _curvature_fit(velocity, dtheta, dt, lqr.curvature_rate_penalty, lqr.initial_curvature_penalty)
     return velocity, curvature
 
 
 # --------------------------------------------------------------------------------------------------
 # tracker and motion model
 # --------------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=8)
+def _lateral_weights(n_h: int, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float, float]]:
+    """Constants of the closed-form lateral rollout over an n_h-step horizon.
+
+    With V_j = v + j dt a (j = 0..n_h-1) and g_j = delta0 / L - kappa_j, the rolled-out errors and the
+    input response are polynomials in (v, a) whose coefficients are weighted sums of g over the horizon.
+    Returns:
+        W (n_h, 5): weight vectors [1, j, n-1-j, Q_j + j (n-1-j), j Q_j] (Q_j = sum_{i>j} i) as columns;
+        their column sums (5,); (N1, N2, B_vv, B_va, B_aa): sum j, sum j^2 and the input-response sums
+        sum j (n-1-j), sum j (Q_j + j (n-1-j)), sum j^2 Q_j.
+    """
+    j = np.arange(n_h, dtype=np.float64)
+    q = np.concatenate([np.cumsum(j[::-1])[::-1][1:], [0.0]])  # Q_j = sum_{i > j} i
+    rest = n_h - 1 - j
+    w = np.stack([np.ones(n_h), j, rest, q + j * rest, j * q], axis=1)
+    w.setflags(write=False)
+    sums = w.sum(axis=0)
+    sums.setflags(write=False)
+    consts = (float(j.sum()), float((j * j).sum()), float((j * rest).sum()), float((j * (q + j * rest)).sum()),
+              float((j * j * q).sum()))
+    return w, sums, consts
+
+
+def _curvature_windows(curvature_profile: np.ndarray, n_h: int) -> np.ndarray:
+    """Per step i the horizon curvatures kappa[i..i+n_h-1], held at the last profile value. (K, M) -> (K, M, n_h)."""
+    m = curvature_profile.shape[1]
+    ext = np.concatenate([curvature_profile[:, :m - 1], np.repeat(curvature_profile[:, m - 1:], n_h, axis=1)],
+                         axis=1)  # (K, m - 1 + n_h)
+    return np.lib.stride_tricks.sliding_window_view(ext, n_h, axis=1)[:, :m]
+
+
+def _lqr_commands(states: np.ndarray, ref_x: np.ndarray, ref_y: np.ndarray, ref_h: np.ndarray,
+                  ref_sin: np.ndarray, ref_cos: np.ndarray, v_ref: np.ndarray, kappa_sums: np.ndarray,
+                  config: PDMConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Longitudinal and lateral LQR commands of one step from the horizon's curvature sums.
+
+    Args:
+        states: (K, 11) current states.
+        ref_x, ref_y, ref_h, ref_sin, ref_cos: (K,) reference pose of the step and sin / cos of its heading.
+        v_ref: (K,) reference velocity at the end of the horizon.
+        kappa_sums: (K, 5) horizon curvatures weighted by the columns of `_lateral_weights`.
+        config: version config.
+    Returns:
+        acceleration command (K,) m/s^2, steering-rate command (K,) rad/s.
+    """
+    lqr = config.lqr
+    dt = lqr.discretization_time_s
+    n_h = lqr.tracking_horizon_steps
+    inv_wb = 1.0 / config.vehicle.wheel_base_m
+    _, w_sums, (n1, n2, b_vv, b_va, b_aa) = _lateral_weights(n_h, dt)
+    dx = states[:, StateIndex.X] - ref_x
+    dy = states[:, StateIndex.Y] - ref_y
+    e_y = dy * ref_cos - dx * ref_sin
+    e_h = normalize_angle(states[:, StateIndex.HEADING] - ref_h)
+    delta0 = states[:, StateIndex.STEERING_ANGLE]
+    v = states[:, StateIndex.VELOCITY_X]
+
+    stop = (v_ref <= lqr.stopping_velocity_mps) & (v <= lqr.stopping_velocity_mps)
+    b_lon = n_h * dt
+    dv = v - v_ref
+    accel_lqr = (-1.0 / (b_lon * lqr.q_longitudinal * b_lon + lqr.r_longitudinal)) * b_lon * lqr.q_longitudinal * dv
+    accel = np.where(stop, -lqr.stopping_proportional_gain * dv, accel_lqr)
+
+    # lateral: linearised along V_j = v + j dt a over the horizon; sums of g_j = delta0 / L - kappa_j
+    ad = accel_lqr * dt
+    d_l = delta0 * inv_wb
+    g = d_l[:, None] * w_sums[None, :] - kappa_sums  # (K, 5): sum_j w(j) g_j per weight column
+    e1 = e_h + dt * (v * g[:, 0] + ad * g[:, 1])
+    e0 = e_y + dt * (e_h * (n_h * v + ad * n1)
+                     + dt * (v * v * g[:, 2] + v * ad * g[:, 3] + ad * ad * g[:, 4]))
+    e1 = np.arctan2(np.sin(e1), np.cos(e1))
+    e2 = np.arctan2(np.sin(delta0), np.cos(delta0))
+    dt2_l = dt * dt * inv_wb
+    b1 = dt2_l * (v * n1 + ad * n2)
+    b0 = dt * dt2_l * (v * v * b_vv + v * ad * b_va + ad * ad * b_aa)
+    b2 = n_h * dt
+    q0, q1, q2 = lqr.q_lateral
+    steer_rate_lqr = -(q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2) / (q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2
+                                                                     + lqr.r_lateral)
+    steer_rate = np.where(stop, 0.0, steer_rate_lqr)
+    return accel, steer_rate
 
 
 def lqr_track(
@@ -328,6 +441,9 @@ def lqr_track(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One step of the batch LQR tracker (spec 1.7 "Per step").
 
+    The lateral error dynamics are rolled over the horizon in closed form (the 3x3 products of the
+    linearised model reduce to weighted sums of the horizon curvatures, see `_lateral_weights`).
+
     Args:
         step: iteration index i (0..39).
         states: (K, 11) current states.
@@ -337,57 +453,13 @@ def lqr_track(
     Returns:
         acceleration command (K,) m/s^2, steering-rate command (K,) rad/s.
     """
-    lqr = config.lqr
-    dt = lqr.discretization_time_s
-    n_h = lqr.tracking_horizon_steps
-    wheel_base = config.vehicle.wheel_base_m
-    ref = reference_poses[:, step]
-    dx = states[:, StateIndex.X] - ref[:, 0]
-    dy = states[:, StateIndex.Y] - ref[:, 1]
-    e_y = -dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])
-    e_h = normalize_angle(states[:, StateIndex.HEADING] - ref[:, 2])
-    delta0 = states[:, StateIndex.STEERING_ANGLE]
-    v = states[:, StateIndex.VELOCITY_X]
-
+    n_h = config.lqr.tracking_horizon_steps
     num = velocity_profile.shape[1]
-    r = min(step + n_h, num - 1)
-    v_ref = velocity_profile[:, r]
-    length = r - step
-    kappa = np.empty((states.shape[0], n_h))
-    kappa[:, :length] = curvature_profile[:, step:r]
-    kappa[:, length:] = curvature_profile[:, r:r + 1]
-
-    stop = (v_ref <= lqr.stopping_velocity_mps) & (v <= lqr.stopping_velocity_mps)
-    b_lon = n_h * dt
-    accel_lqr = (-1.0 / (b_lon * lqr.q_longitudinal * b_lon + lqr.r_longitudinal)) * b_lon * lqr.q_longitudinal * (v - v_ref)
-    accel = np.where(stop, -lqr.stopping_proportional_gain * (v - v_ref), accel_lqr)
-
-    # lateral: linearise along v_k = v + k dt a, roll the 3-state error dynamics over the horizon
-    v_prof = v[:, None] + np.concatenate(
-        [np.zeros((v.shape[0], 1)), np.cumsum(np.repeat(accel_lqr[:, None] * dt, n_h - 1, axis=1), axis=1)], axis=1
-    )  # (K, n_h)
-    a_k = v_prof * dt
-    b_k = v_prof * dt / wheel_base
-    c_k = -v_prof * kappa * dt
-    inc = b_k * delta0[:, None] + c_k  # heading-error increment per step (free response)
-    cs = np.cumsum(inc, axis=1)
-    th_before = e_h[:, None] + np.concatenate([np.zeros_like(cs[:, :1]), cs[:, :-1]], axis=1)
-    e0 = e_y + (a_k * th_before).sum(axis=1)
-    e1 = e_h + cs[:, -1]
-    e2 = delta0
-    e1 = np.arctan2(np.sin(e1), np.cos(e1))
-    e2 = np.arctan2(np.sin(e2), np.cos(e2))
-    bd_before = np.arange(n_h, dtype=np.float64) * dt  # input response of the steering state
-    bth_inc = b_k * bd_before[None, :]
-    bcs = np.cumsum(bth_inc, axis=1)
-    bth_before = np.concatenate([np.zeros_like(bcs[:, :1]), bcs[:, :-1]], axis=1)
-    b0 = (a_k * bth_before).sum(axis=1)
-    b1 = bcs[:, -1]
-    b2 = n_h * dt
-    q0, q1, q2 = lqr.q_lateral
-    steer_rate_lqr = -(q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2) / (q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2 + lqr.r_lateral)
-    steer_rate = np.where(stop, 0.0, steer_rate_lqr)
-    return accel, steer_rate
+    ref = reference_poses[:, step]
+    w, _, _ = _lateral_weights(n_h, config.lqr.discretization_time_s)
+    kappa_sums = _curvature_windows(curvature_profile, n_h)[:, step] @ w  # (K, 5)
+    return _lqr_commands(states, ref[:, 0], ref[:, 1], ref[:, 2], np.sin(ref[:, 2]), np.cos(ref[:, 2]),
+                         velocity_profile[:, min(step + n_h, num - 1)], kappa_sums, config)
 
 
 def bicycle_propagate(states: np.ndarray, accel_cmd: np.ndarray, steer_rate_cmd: np.ndarray,
@@ -447,7 +519,16 @@ def simulate(initial_state: np.ndarray, reference_poses: np.ndarray, config: PDM
     out = np.empty((k, n, STATE_SIZE), dtype=np.float64)
     out[:, 0] = np.asarray(initial_state, dtype=np.float64)
     velocity, curvature = reference_profiles(ref, config)
+    n_h = config.lqr.tracking_horizon_steps
+    w, _, _ = _lateral_weights(n_h, config.lqr.discretization_time_s)
+    kappa_sums = np.ascontiguousarray(np.moveaxis(_curvature_windows(curvature, n_h) @ w, 1, 0))  # (M, K, 5)
+    num = velocity.shape[1]
+    v_ref = np.ascontiguousarray(velocity[:, np.minimum(np.arange(n - 1) + n_h, num - 1)].T)  # (n - 1, K)
+    ref_t = np.ascontiguousarray(np.moveaxis(ref, 1, 0))  # (n, K, 3)
+    ref_sin, ref_cos = np.sin(ref_t[..., 2]), np.cos(ref_t[..., 2])
     for i in range(n - 1):
-        accel, steer_rate = lqr_track(i, out[:, i], ref, velocity, curvature, config)
+        r = ref_t[i]
+        accel, steer_rate = _lqr_commands(out[:, i], r[:, 0], r[:, 1], r[:, 2], ref_sin[i], ref_cos[i], v_ref[i],
+                                          kappa_sums[i], config)
         out[:, i + 1] = bicycle_propagate(out[:, i], accel, steer_rate, config)
     return out

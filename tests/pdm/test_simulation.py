@@ -4,6 +4,7 @@ import pytest
 
 from pipelines.core.errors import ConfigError
 from pipelines.pdm.config import V1_CONFIG, V2_CONFIG, get_config
+from pipelines.pdm.context import StateIndex
 from pipelines.pdm.simulation import (
     bicycle_propagate,
     interpolate_trajectory,
@@ -141,3 +142,60 @@ def test_batch_equals_singles():
     batch = simulate(_state(), refs, V1_CONFIG)
     for i in range(4):
         np.testing.assert_allclose(batch[i], simulate(_state(), refs[i:i + 1], V1_CONFIG)[0], atol=1e-12)
+
+
+def _explicit_lateral_command(state, ref_pose, v_ref, kappa, config):
+    """The steering-rate LQR command from an explicit rollout of the 3x3 linearised error dynamics (spec 1.7)."""
+    lqr = config.lqr
+    dt, n = lqr.discretization_time_s, lqr.tracking_horizon_steps
+    wb = config.vehicle.wheel_base_m
+    v, delta = state[StateIndex.VELOCITY_X], state[StateIndex.STEERING_ANGLE]
+    b_lon = n * dt
+    accel = -b_lon * lqr.q_longitudinal * (v - v_ref) / (b_lon * lqr.q_longitudinal * b_lon + lqr.r_longitudinal)
+    dx, dy = state[0] - ref_pose[0], state[1] - ref_pose[1]
+    e = np.array([-dx * np.sin(ref_pose[2]) + dy * np.cos(ref_pose[2]),
+                  np.arctan2(np.sin(state[2] - ref_pose[2]), np.cos(state[2] - ref_pose[2])), delta])
+    b = np.zeros(3)
+    for k in range(n):
+        vk = v + k * dt * accel
+        a_mat = np.array([[1.0, vk * dt, 0.0], [0.0, 1.0, vk * dt / wb], [0.0, 0.0, 1.0]])
+        e = a_mat @ e + np.array([0.0, -vk * kappa[k] * dt, 0.0])
+        b = a_mat @ b + np.array([0.0, 0.0, dt])
+    e[1:] = np.arctan2(np.sin(e[1:]), np.cos(e[1:]))
+    q = np.diag(lqr.q_lateral)
+    return -(b @ q @ e) / (b @ q @ b + lqr.r_lateral)
+
+
+@pytest.mark.parametrize("step", [0, 12, 29, 30, 35, 39])
+def test_closed_form_lateral_lqr_matches_explicit_rollout(step):
+    rng = np.random.default_rng(step)
+    k = 6
+    ref = np.zeros((k, 41, 3))
+    ref[:, :, 0] = rng.uniform(2, 12, (k, 1)) * np.arange(41) * 0.1 + 300.0
+    ref[:, :, 1] = rng.normal(0, 0.5, (k, 41)).cumsum(axis=1) * 0.1 - 40.0
+    ref[:, :, 2] = rng.normal(0, 0.05, (k, 41)).cumsum(axis=1)
+    vel, curv = reference_profiles(ref, V2_CONFIG)
+    states = np.zeros((k, 11))
+    states[:, :3] = ref[:, step] + rng.normal(0, [0.3, 0.3, 0.05], (k, 3))
+    states[:, 3] = rng.uniform(0.5, 14, k)
+    states[:, StateIndex.STEERING_ANGLE] = rng.normal(0, 0.05, k)
+    _, rate = lqr_track(step, states, ref, vel, curv, V2_CONFIG)
+    n_h = V2_CONFIG.lqr.tracking_horizon_steps
+    r = min(step + n_h, vel.shape[1] - 1)
+    for i in range(k):
+        kappa = np.concatenate([curv[i, step:r], np.full(n_h - (r - step), curv[i, r])])
+        expect = _explicit_lateral_command(states[i], ref[i, step], vel[i, r], kappa, V2_CONFIG)
+        np.testing.assert_allclose(rate[i], expect, rtol=1e-9, atol=1e-12)
+
+
+def test_simulate_equals_stepwise_tracker():
+    rng = np.random.default_rng(3)
+    local = np.cumsum(rng.uniform(0, 3, (5, 8, 3)) * [1, 0.2, 0.02], axis=1)
+    refs = local_poses_to_samples(_state(6.0), T0, local, 0.5)
+    out = simulate(_state(6.0), refs, V2_CONFIG)
+    vel, curv = reference_profiles(refs, V2_CONFIG)
+    s = np.repeat(_state(6.0)[None], 5, axis=0)
+    for i in range(40):
+        accel, rate = lqr_track(i, s, refs, vel, curv, V2_CONFIG)
+        s = bicycle_propagate(s, accel, rate, V2_CONFIG)
+        np.testing.assert_allclose(out[:, i + 1], s, atol=1e-9)
