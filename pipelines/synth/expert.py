@@ -19,7 +19,7 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, IDMParams, LanePath, Occupancy,
-                      exit_blocked, idm_accel, time_to_cover)
+                      exit_blocked, must_yield, idm_accel, time_to_cover)
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,7 @@ class ExpertConfig:
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     static_extra_gap_m: float = 5.0
     soft_stop_s: float = 0.8
+    pass_clearance_m: float = 0.7
 
 
 def smoothstep5(u: np.ndarray) -> np.ndarray:
@@ -69,6 +70,7 @@ class Ego:
         self.offset_base = 0.0
         self.ramps: list[tuple[float, float, float]] = []
         self.committed: set[int] = set()
+        self.go_lit: set[int] = set()
         self.maneuver = ""            # "", "lane_change", "overtake"
         self.maneuver_end_s = 0.0
         self.lane_fid = start_fid
@@ -298,21 +300,22 @@ class Ego:
                     return stop - front
                 self.committed.add(ln.fid)
                 continue
-            if ln.lit:
-                busy = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase}) or box_full
-                red, t_red = net.light_state(ln.fid, t)
-                clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
-                v_lim = float(min(ln.speed_limit_mps, np.sqrt(cfg.max_lateral_accel_mps2 / max(np.abs(ln.curvature).max(), 1e-4))))
-                t_clear = time_to_cover(clear, self.v, 1.2, max(v_lim, 3.0)) + cfg.clear_margin_s
-                if not red and not busy and t_red > t_clear:
-                    self.committed.add(ln.fid)
-                    continue
-                gap = stop - front
-                if not red and not busy and self.v ** 2 / (2.0 * max(gap, 0.1)) > cfg.max_decel_mps2:
-                    self.committed.add(ln.fid)  # cannot stop comfortably: go
-                    continue
-                return gap
-            return np.inf
+            busy = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase}) or box_full \
+                or (ln.turn == "left" and must_yield(net, ln.fid, occ, -1))
+            red, t_red = net.light_state(ln.fid, t)
+            clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
+            v_lim = float(min(ln.speed_limit_mps,
+                              np.sqrt(cfg.max_lateral_accel_mps2 / max(np.abs(ln.curvature).max(), 1e-4))))
+            t_clear = time_to_cover(clear, self.v, 1.2, max(v_lim, 3.0)) + cfg.clear_margin_s
+            gap = stop - front
+            need = self.v ** 2 / (2.0 * max(gap, 0.1))
+            if not red and not busy and t_red > t_clear:
+                self.go_lit.add(ln.fid)  # go (re-checked every step until the front is past the line)
+                continue
+            if ln.fid in self.go_lit and not red and need > cfg.max_decel_mps2:
+                continue  # decided to go and too close to stop comfortably: keep going
+            self.go_lit.discard(ln.fid)
+            return gap
         return np.inf
 
     # ------------------------------------------------------------------ lane changes and overtaking
@@ -346,7 +349,8 @@ class Ego:
                     target = lane.left_fid if i_good < i_cur else lane.right_fid
         if target is None:
             return
-        if remaining < l_lc + 12.0 or not self._target_free(target, occ, l_lc):
+        if remaining < l_lc + 12.0 or not self._target_free(target, occ, l_lc) \
+                or self._static_in_lane(target, objs, l_lc + 25.0):
             if not blocked and remaining < l_lc + 12.0:  # give up this turn, take one from this lane
                 self.desired_out[lane.group_fid] = self._choose_out(lane.group_fid, from_lane=lane_fid)
                 self._rebuild(self.plan[:k + 1])
@@ -361,6 +365,31 @@ class Ego:
         self.ramps = [(s_t, s_t + l_lc, -d_t)]
         self.maneuver = "lane_change"
         self.committed = set()
+
+    def _static_in_lane(self, fid: int, objs: dict[str, np.ndarray], ahead_m: float) -> bool:
+        """True if a static object or a stopped vehicle overlaps lane `fid` (plus its successors) from
+        just behind the ego to `ahead_m` ahead of it."""
+        if len(objs["yaw"]) == 0:
+            return False
+        cand = objs["static"] | (np.hypot(objs["vxy"][:, 0], objs["vxy"][:, 1]) < 0.5)
+        d_ego = np.hypot(objs["xy"][:, 0] - self.x, objs["xy"][:, 1] - self.y)
+        sel = np.nonzero(cand & (d_ego < ahead_m + 10.0))[0]
+        if len(sel) == 0:
+            return False
+        plan = [fid] + list(self.net.lanes[fid].successors[:1])
+        tp = LanePath(self.net, plan).arrays()
+        s_t, _ = tp.project(np.array([self.x, self.y]), tp.length / 2, window_m=tp.length)
+        keep = (tp.s > s_t - 6.0) & (tp.s < s_t + ahead_m)
+        pts = tp.xy[keep]
+        if len(pts) == 0:
+            return False
+        dist = np.linalg.norm(objs["xy"][sel][:, None, :] - pts[None], axis=-1)  # (N, M)
+        j = np.argmin(dist, axis=1)
+        d = dist[np.arange(len(sel)), j]
+        rel = objs["yaw"][sel] - tp.heading[keep][j]
+        lat_ext = 0.5 * (np.abs(objs["size"][sel, 0] * np.sin(rel)) + np.abs(objs["size"][sel, 1] * np.cos(rel)))
+        half = 0.5 * self.net.lanes[fid].width_m
+        return bool(np.any(d < half + lat_ext - 0.2))
 
     def _target_free(self, target: int, occ: Occupancy, l_lc: float) -> bool:
         net = self.net
@@ -396,6 +425,9 @@ class Ego:
         dn0, dn1 = s_obs1 + 9.0, s_obs1 + 29.0
         if up0 < self.s - 1.0:
             return
+        s_lane0 = lane_start
+        if any(c0 - 5.0 < dn1 - s_lane0 and c1 + 5.0 > up0 - s_lane0 for c0, c1, _ in lane.crosswalks):
+            return  # never stop in the oncoming lane for people crossing: no overtaking over a crosswalk
         onc = net.lanes[lane.oncoming_fid]
         dist = dn1 - self.s  # time to leave the zone, accelerating at 1.5 m/s^2 from the current speed
         t_man = (-self.v + np.sqrt(self.v ** 2 + 3.0 * dist)) / 1.5 + 1.0
@@ -411,7 +443,19 @@ class Ego:
                 for so, vo, lo, io in occ.by_lane.get(pp, ()):
                     if base + net.lanes[pp].length - so - vo * t_man < zone_end:
                         return
-        w = 0.5 * (lane.width_m + onc.width_m)
+        # shift only as far as the obstacle needs (its left edge + ego half width + clearance), at most
+        # to the oncoming lane's centre: a car pulled over onto the shoulder is passed within the own lane
+        # (every static object within 12 m of the blocking one: a work zone is several cones and a barrier)
+        near = np.nonzero(objs["static"] & (np.hypot(*(objs["xy"] - objs["xy"][lead_i]).T) < 12.0))[0]
+        left_edge = -np.inf
+        h_obs = self.path.pose_at(s_obs0)[2]
+        for i in near:
+            _, d_i = self.path.project(objs["xy"][i], s_obs0, window_m=20.0)
+            rel = float(objs["yaw"][i]) - h_obs
+            sz = objs["size"][i]
+            left_edge = max(left_edge, d_i + 0.5 * (abs(sz[0] * np.sin(rel)) + abs(sz[1] * np.cos(rel))))
+        w_full = 0.5 * (lane.width_m + onc.width_m)
+        w = float(np.clip(left_edge + 0.5 * EGO_WIDTH_M + self.cfg.pass_clearance_m, 1.0, w_full))
         self.ramps = [(up0, up1, w), (dn0, dn1, -w)]
         self.offset_base = 0.0
         self.maneuver = "overtake"

@@ -5,8 +5,8 @@ against the ground plane z = 0, raised sidewalks (z = kerb height beyond the fir
 kerb faces (vertical strips of the kerb height along the road edges) and the boxes of the frame's objects
 (vertical sides and tops). Because boxes and kerbs are vertical prisms, the horizontal part of every
 intersection depends only on the azimuth: it is solved once per azimuth (A x B slab tests, A x K segment
-tests) and then lifted to every ring, so a sweep costs O(R * A * B) array work and no Python loop over
-rays. Output as OpenScene's MergedPointCloud: float32 (6, N) rows x, y, z, intensity, ring, lidar_info
+tests) and only the (azimuth, box) pairs that hit are lifted to every ring, so a sweep costs
+O(A * (B + K) + R * P) array work (P hit pairs, a few per cent of A * B) and no Python loop over rays. Output as OpenScene's MergedPointCloud: float32 (6, N) rows x, y, z, intensity, ring, lidar_info
 in the ego frame (origin at the rear axle on the ground, x forward, y left), as navsim-data.md 1.3.
 """
 from __future__ import annotations
@@ -94,17 +94,27 @@ def cast_sweep(boxes: np.ndarray, names: np.ndarray, kerbs: np.ndarray, cfg: Lid
         t_out = np.where(hit2d, t_out, big)
         z_bot = boxes[:, 2] - 0.5 * boxes[:, 5]
         z_top = boxes[:, 2] + 0.5 * boxes[:, 5]
-        z_in = oz + t_in[None] * tan_el[:, None, None]  # (R, A, B)
-        side = (z_in >= z_bot) & (z_in <= z_top)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_top = (z_top - oz)[None, None, :] / tan_el[:, None, None]  # (R, 1, B)
-        top = (z_in > z_top) & (t_top >= t_in[None]) & (t_top <= t_out[None])
-        t_box = np.where(side, t_in[None], np.where(top, t_top, big))  # (R, A, B)
-        j_box = np.argmin(t_box, axis=2)  # (R, A)
-        t_box_min = np.take_along_axis(t_box, j_box[..., None], axis=2)[..., 0]
+        box_int = np.array([_INTENSITY.get(str(n), 60.0) for n in names])
+        # only the (azimuth, box) pairs whose vertical prism the ray crosses are lifted to the rings
+        pa, pb = np.nonzero(hit2d)  # (P,), sorted by azimuth
+        t_box_min = np.full((R, A), big)
+        int_box = np.zeros((R, A))
+        if len(pa):
+            tin, tout = t_in[pa, pb], t_out[pa, pb]  # (P,)
+            z_in = oz + tin[None] * tan_el[:, None]  # (R, P)
+            side = (z_in >= z_bot[pb]) & (z_in <= z_top[pb])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_top = (z_top[pb] - oz)[None] / tan_el[:, None]  # (R, P)
+            top = (z_in > z_top[pb]) & (t_top >= tin) & (t_top <= tout)
+            t_box = np.where(side, tin[None], np.where(top, t_top, big))  # (R, P)
+            ua, starts, seg = np.unique(pa, return_index=True, return_inverse=True)
+            t_seg = np.minimum.reduceat(t_box, starts, axis=1)  # (R, U) nearest box per (ring, azimuth)
+            first = np.where(t_box == t_seg[:, seg], box_int[pb][None], -np.inf)
+            t_box_min[:, ua] = t_seg
+            int_box[:, ua] = np.maximum.reduceat(first, starts, axis=1)
     else:
         t_box_min = np.full((R, A), big)
-        j_box = np.zeros((R, A), dtype=np.int64)
+        int_box = np.zeros((R, A))
     # --- ground / sidewalk / kerb face
     with np.errstate(divide="ignore"):
         t_ground = np.where(tan_el < 0, oz / -tan_el, big)[:, None] * np.ones((1, A))  # (R, A)
@@ -125,9 +135,7 @@ def cast_sweep(boxes: np.ndarray, names: np.ndarray, kerbs: np.ndarray, cfg: Lid
     z = np.where(kind[rr, aa] == 0, np.where(is_box[rr, aa], z, 0.0), z)
     inten = np.where(kind[rr, aa] == 1, _INTENSITY["kerb"], np.where(kind[rr, aa] == 2, _INTENSITY["sidewalk"],
                                                                       _INTENSITY["ground"]))
-    if B:
-        box_int = np.array([_INTENSITY.get(str(n), 60.0) for n in names])
-        inten = np.where(is_box[rr, aa], box_int[j_box[rr, aa]], inten)
+    inten = np.where(is_box[rr, aa], int_box[rr, aa], inten)
     inten = np.clip(inten + rng.normal(0.0, 4.0, len(rr)), 0.0, 255.0)
     # remove returns on the ego's own body footprint
     own = (x > -EGO_REAR_M) & (x < EGO_FRONT_M) & (np.abs(y) < 0.5 * EGO_WIDTH_M)

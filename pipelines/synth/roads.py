@@ -2,7 +2,9 @@
 
 What it computes: a jittered grid of junctions joined by two-way roads (straight or curved cubic
 Beziers) with one to three lanes per direction (~3.5 m wide), four-way, T and L junctions with lane
-connectors, signalised junctions (three or more arms) with protected per-arm phases, mid-block
+connectors, signalised junctions (three or more arms) with two-phase signals (opposing approaches green
+together, left turns permissive: they yield to oncoming traffic; green, amber, all-red; cycle ~27-34 s, reds ~13-20 s,
+independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
 direction of one road, lanes are ordered left (index 0, next to the median) to right, a lane connector
@@ -56,9 +58,11 @@ class NetworkConfig:
     crosswalk_width_m: float = 4.0
     carpark_probability: float = 0.25
     sample_spacing_m: float = 1.0
-    #: signal timing: green, amber (logged as not red), all-red, per arm
-    green_s: float = 7.0
-    amber_s: float = 2.0
+    #: two-phase signal timing: the main road's green and the side road's green are drawn per junction in
+    #: these ranges; each green is followed by amber (logged as not red) and an all-red interval
+    main_green_s: tuple[float, float] = (11.0, 15.0)
+    side_green_s: tuple[float, float] = (8.0, 11.0)
+    amber_s: float = 3.0
     all_red_s: float = 1.0
     stop_polygon_depth_m: float = 2.0
 
@@ -85,7 +89,8 @@ class Lane:
     intersection_fid: int | None = None
     turn: str = ""
     lit: bool = False
-    phase: int = -1                   # signal phase (arm) index at its intersection
+    phase: int = -1                   # signal phase group (0 main road, 1 side road) at its intersection
+    yield_to: tuple[int, ...] = ()    # permissive left turns: lanes/connectors of oncoming traffic to yield to
     stop_fid: int | None = None
     left_boundary_fid: int = 0
     right_boundary_fid: int = 0
@@ -124,6 +129,7 @@ class Intersection:
     n_phases: int
     offset_s: float
     connector_fids: list[int] = field(default_factory=list)
+    green_s: tuple[float, ...] = ()   # per phase group: green duration (amber and all-red follow)
 
 
 @dataclass
@@ -155,25 +161,26 @@ class RoadNetwork:
     parking_slots: np.ndarray                         # (P, 3) x, y, heading of parked-car slots
     walk_paths: list[np.ndarray]                      # sidewalk polylines (pedestrians walk along)
 
-    @property
-    def cycle_s(self) -> float:
+    def cycle_of(self, inter: Intersection) -> float:
+        """Signal cycle (s) of a lit intersection: per phase group green + amber + all-red."""
         c = self.config
-        return c.green_s + c.amber_s + c.all_red_s
+        return float(sum(g + c.amber_s + c.all_red_s for g in inter.green_s))
 
     def light_state(self, connector_fid: int, t_s: float) -> tuple[bool, float]:
         """(is_red, seconds until red) of a lit connector at time t; (False, inf) when unlit.
 
-        Amber counts as not red (as OpenScene logs it); "seconds until red" is 0 while red.
+        Phase groups run in order (green, amber, all-red each); amber counts as not red (as OpenScene logs
+        it); "seconds until red" is 0 while red.
         """
         lane = self.lanes[connector_fid]
         if not lane.lit or lane.intersection_fid is None:
             return False, np.inf
         inter = self.intersections[lane.intersection_fid]
-        period = self.cycle_s
-        cycle = period * inter.n_phases
+        c = self.config
+        cycle = self.cycle_of(inter)
         tau = (t_s + inter.offset_s) % cycle
-        start = lane.phase * period
-        open_s = self.config.green_s + self.config.amber_s
+        start = sum(g + c.amber_s + c.all_red_s for g in inter.green_s[:lane.phase])
+        open_s = inter.green_s[lane.phase] + c.amber_s
         rel = (tau - start) % cycle
         if rel < open_s:
             return False, open_s - rel
@@ -480,7 +487,9 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
     inter_fid = ids("intersection")
     lit = len(arms) >= 3
     connectors: list[int] = []
+    conn_arm: dict[int, int] = {}
     pieces = []
+    group, oncoming = _phase_groups(arms)
     for arm_idx, arm in enumerate(arms):
         in_rb = roadblocks[arm["in"]]
         n_in = len(in_rb.lane_fids)
@@ -535,7 +544,7 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
                 speed = min(la.speed_limit_mps, lb.speed_limit_mps)
                 conn = Lane(fid=cfid, kind="connector", xy=xy, s=cs, heading=ch, curvature=ck,
                             width_m=la.width_m, speed_limit_mps=speed, group_fid=rbc,
-                            successors=[b], intersection_fid=inter_fid, turn=turn, lit=lit, phase=arm_idx)
+                            successors=[b], intersection_fid=inter_fid, turn=turn, lit=lit, phase=group[arm_idx])
                 lbd, rbd = ids("boundary"), ids("boundary")
                 boundaries[lbd] = LineString(offset_polyline(xy, ch, 0.5 * conn.width_m))
                 boundaries[rbd] = LineString(offset_polyline(xy, ch, -0.5 * conn.width_m))
@@ -551,6 +560,7 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
                         stop_for_lane[a] = sfid
                     conn.stop_fid = stop_for_lane[a]
                 lanes[cfid] = conn
+                conn_arm[cfid] = arm_idx
                 la.successors.append(cfid)
                 fids.append(cfid)
                 connectors.append(cfid)
@@ -564,7 +574,49 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
             for lf in roadblocks[rb_fid].lane_fids:
                 ln = lanes[lf]
                 pieces.append(shapely.Point(ln.xy[end]).buffer(0.5 * ln.width_m))
-    poly = shapely.union_all(pieces).convex_hull.buffer(0.2)
+    # permissive left turns yield to the oncoming approach (its lanes and its straight/right connectors)
+    for cfid in connectors:
+        conn = lanes[cfid]
+        opp = oncoming[conn_arm[cfid]]
+        if conn.turn != "left" or opp < 0:
+            continue
+        opp_lanes = roadblocks[arms[opp]["in"]].lane_fids
+        conn.yield_to = tuple(list(opp_lanes) + [c for lf in opp_lanes for c in lanes[lf].successors
+                                                 if lanes[c].turn != "left"])
+    # the junction's paved area reaches the kerbs: the connectors' hull widened by most of the shoulder
+    poly = shapely.union_all(pieces).convex_hull.buffer(0.8 * config.shoulder_width_m)
+    n_groups = max(group) + 1 if group else 1
+    lo_hi = [config.main_green_s] + [config.side_green_s] * (n_groups - 1)
+    greens = tuple(float(rng.uniform(*r)) for r in lo_hi)
     intersections[inter_fid] = Intersection(fid=inter_fid, center=np.asarray(center), polygon=poly, lit=lit,
-                                            n_phases=len(arms),
-                                            offset_s=float(rng.uniform(0, 1000.0)), connector_fids=connectors)
+                                            n_phases=n_groups,
+                                            offset_s=float(rng.uniform(0, 1000.0)), connector_fids=connectors,
+                                            green_s=greens)
+
+
+def _phase_groups(arms: list[dict]) -> tuple[list[int], list[int]]:
+    """Two-phase signal groups of a junction's arms and each arm's oncoming arm.
+
+    The most nearly opposite pair of arms (the main road) is group 0, every other arm group 1; an arm's
+    oncoming arm is the other arm of its group when the two point (roughly) opposite ways, else -1.
+    Args:
+        arms: per arm a dict with "dir" (2,), the unit direction pointing out of the junction.
+    Returns:
+        (group per arm, oncoming arm index per arm or -1).
+    """
+    n = len(arms)
+    if n < 2:
+        return [0] * n, [-1] * n
+    d = np.array([a["dir"] for a in arms])
+    dots = d @ d.T + 3.0 * np.eye(n)
+    i, j = np.unravel_index(int(np.argmin(dots)), dots.shape)
+    group = [1] * n
+    group[i] = group[j] = 0
+    oncoming = [-1] * n
+    for a in range(n):
+        mates = [b for b in range(n) if b != a and group[b] == group[a]]
+        if mates:
+            b = min(mates, key=lambda m: dots[a, m])
+            if dots[a, b] < -0.6:
+                oncoming[a] = b
+    return group, oncoming

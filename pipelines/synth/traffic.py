@@ -3,7 +3,8 @@
 What it computes: paths made of consecutive lanes and connectors, the Intelligent Driver Model
 (Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
 occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks when no vehicle is
-close, walking along sidewalks). Vehicles do not change lanes. Units: metres, seconds, radians, in the
+close, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane, and
+permissive left turns that yield to oncoming traffic (`must_yield`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
 city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
 """
 from __future__ import annotations
@@ -156,12 +157,15 @@ class LanePath:
 
 
 def random_lane_walk(net: RoadNetwork, start_fid: int, length_m: float, rng: np.random.Generator,
-                     avoid: set[int] = frozenset()) -> list[int]:
-    """A random sequence of lanes/connectors from `start_fid` of at least `length_m` (or until a dead end)."""
+                     avoid: set[int] = frozenset(), no_left: bool = False) -> list[int]:
+    """A random sequence of lanes/connectors from `start_fid` of at least `length_m` (or until a dead end);
+    `no_left`: avoid left-turn connectors where another way exists (bicycles riding at the road edge)."""
     fids, total = [start_fid], net.lanes[start_fid].length
     while total < length_m:
         succ = [f for f in net.lanes[fids[-1]].successors
                 if f not in avoid and not any(g in avoid for g in net.lanes[f].successors)]
+        if no_left and any(net.lanes[f].turn != "left" for f in succ):
+            succ = [f for f in succ if net.lanes[f].turn != "left"]
         if not succ:
             break
         f = succ[int(rng.integers(len(succ)))]
@@ -196,6 +200,14 @@ class Agent:
     committed: set[int] = field(default_factory=set)  # connectors this vehicle committed to enter
     v0_cache: tuple[int, float] | None = None
     walk_cache: tuple[np.ndarray, np.ndarray] | None = None
+    lateral_m: float = 0.0             # path followers: offset from the lane centre (bicycles: the road edge)
+
+    def path_pose(self, s: float) -> tuple[float, float, float]:
+        """(x, y, yaw) at path arc length s, shifted by `lateral_m` to the left of the lane centre."""
+        x, y, h = self.path.pose_at(s)
+        if self.lateral_m:
+            x, y = x - self.lateral_m * math.sin(h), y + self.lateral_m * math.cos(h)
+        return x, y, h
 
 
 def place_on_walk(agent: Agent) -> None:
@@ -218,6 +230,7 @@ class Occupancy:
 
     def __init__(self) -> None:
         self.by_lane: dict[int, list[tuple[float, float, float, int]]] = {}
+        self.next_turn: dict[int, str] = {}   # agent id -> turn of the next connector (agents on lanes)
 
     def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:
         self.by_lane.setdefault(fid, []).append((s, v, length, ident))
@@ -240,6 +253,24 @@ def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occu
     for so, vo, lo, io in occ.by_lane.get(nxt, ()):
         if io != ident and so - 0.5 * lo < own_len + 3.0 and vo < 3.0:
             return True
+    return False
+
+
+def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int, gap_s: float = 5.0) -> bool:
+    """Permissive left turn: True while oncoming traffic (in the junction, or reaching its stop line within
+    `gap_s`, or waiting at it to go straight/right) has the right of way over connector `connector_fid`."""
+    for fid in net.lanes[connector_fid].yield_to:
+        lane = net.lanes[fid]
+        for so, vo, lo, io in occ.by_lane.get(fid, ()):
+            if io == ident:
+                continue
+            if lane.kind == "connector":
+                return True
+            if occ.next_turn.get(io) == "left":
+                continue  # opposing left turns pass each other
+            dist = lane.length - so - 0.5 * lo
+            if dist < 4.0 + vo * gap_s and (vo > 0.5 or dist < 10.0):
+                return True
     return False
 
 

@@ -24,7 +24,7 @@ from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
-                      Occupancy, exit_blocked, idm_scalar, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
+                      Occupancy, exit_blocked, idm_scalar, must_yield, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -48,6 +48,11 @@ class WorldConfig:
     sidewalk_pedestrians: int = 6
     roadside_static_objects: int = 4
     blocked_lane_probability: float = 0.2
+    #: share of logs that start on a two-way single-lane road with a broken-down car or a work zone ahead
+    #: and a gap in the oncoming traffic (the expert overtakes through the oncoming lane)
+    overtake_scenario_probability: float = 0.3
+    max_bicycles: int = 3
+    bicycle_speed_mps: tuple[float, float] = (3.5, 6.0)
     annotation_radius_m: float = 60.0
     light_radius_m: float = 150.0
     command_lookahead_m: float = 20.0
@@ -87,23 +92,40 @@ class SimResult:
 # --------------------------------------------------------------------------------------------- setup
 def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     lanes = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0]
-    start = lanes[int(rng.integers(len(lanes)))]
-    s0 = float(rng.uniform(5.0, start.length - 40.0))
+    overtake = rng.random() < cfg.overtake_scenario_probability
+    two_way_single = [ln for ln in lanes if ln.length > 125.0 and ln.oncoming_fid is not None
+                      and len(net.roadblocks[ln.group_fid].lane_fids) == 1 and not ln.crosswalks]
+    if overtake and two_way_single:
+        start = two_way_single[int(rng.integers(len(two_way_single)))]
+        s0 = float(rng.uniform(5.0, start.length - 120.0))
+    else:
+        overtake = False
+        start = lanes[int(rng.integers(len(lanes)))]
+        s0 = float(rng.uniform(5.0, start.length - 40.0))
     v0 = float(rng.uniform(0.0, 0.95) * start.speed_limit_mps)
     ego = Ego(net, start.fid, s0, v0, cfg.expert, rng)
     ex, ey = ego.x, ego.y
     agents: list[Agent] = []
     ident = 0
     blocked: set[int] = set()
+    no_spawn: set[int] = set()
     # a blocked lane ahead (broken-down car or a work zone)
-    if rng.random() < cfg.blocked_lane_probability and start.length - s0 > 90.0:
-        sb = s0 + float(rng.uniform(45.0, min(80.0, start.length - s0 - 40.0)))
+    if overtake or (rng.random() < cfg.blocked_lane_probability and start.length - s0 > 90.0):
+        hi = start.length - s0 - (70.0 if overtake else 40.0)
+        for _ in range(8):  # keep crosswalks out of the overtaking zone
+            sb = s0 + float(rng.uniform(40.0, max(min(75.0, hi), 41.0)))
+            if not any(c0 - 40.0 < sb < c1 + 45.0 for c0, c1, _ in start.crosswalks):
+                break
         j = int(np.searchsorted(start.s, sb))
         bx, by = start.xy[j]
         bh = float(start.heading[j])
         blocked.add(start.fid)
-        if rng.random() < 0.5:
-            agents.append(Agent(ident, "vehicle", np.array([4.7, 1.95, 1.6]), bx, by, bh))
+        if overtake:  # a gap in the oncoming traffic: nobody starts on the oncoming lane
+            no_spawn.add(int(start.oncoming_fid))
+        if rng.random() < 0.5:  # a broken-down car, often pulled over half onto the shoulder
+            shift = -float(rng.uniform(0.6, 1.3)) if rng.random() < 0.6 and start.right_fid is None else 0.0
+            agents.append(Agent(ident, "vehicle", np.array([4.7, 1.95, 1.6]), bx - shift * np.sin(bh),
+                                by + shift * np.cos(bh), bh))
             ident += 1
         else:
             t, nrm = np.array([np.cos(bh), np.sin(bh)]), np.array([-np.sin(bh), np.cos(bh)])
@@ -113,8 +135,19 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
                 ident += 1
             agents.append(Agent(ident, "barrier", np.array([0.5, 2.4, 1.0]), bx, by, bh))
             ident += 1
+    # bicycles at the right road edge (on the shoulder, beside the rightmost lane), slow
+    edge = [ln for ln in lanes if ln.right_fid is None and ln.fid not in blocked
+            and np.min(np.hypot(ln.xy[:, 0] - ex, ln.xy[:, 1] - ey)) < 90.0]
+    for _ in range(int(rng.integers(0, cfg.max_bicycles + 1)) if edge else 0):
+        ln = edge[int(rng.integers(len(edge)))]
+        s = float(rng.uniform(2.0, ln.length - 5.0))
+        path = LanePath(net, random_lane_walk(net, ln.fid, 300.0, rng, blocked, no_left=True)).arrays()
+        v = float(rng.uniform(*cfg.bicycle_speed_mps))
+        agents.append(Agent(ident, "bicycle", np.array([1.8, 0.6, 1.7]), path=path, s=s, v=v, v0=v,
+                            lateral_m=-(0.5 * ln.width_m + 0.8)))
+        ident += 1
     # moving vehicles on lanes near the ego
-    near = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.fid not in blocked
+    near = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.fid not in blocked | no_spawn
             and np.min(np.hypot(ln.xy[:, 0] - ex, ln.xy[:, 1] - ey)) < cfg.traffic_radius_m]
     cands = []
     for ln in near:
@@ -190,7 +223,7 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         ident += 1
     for a in agents:
         if a.path is not None:
-            a.x, a.y, a.yaw = a.path.pose_at(a.s)
+            a.x, a.y, a.yaw = a.path_pose(a.s)
     return ego, agents
 
 
@@ -200,7 +233,7 @@ def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
     poses = []
     for a in act:
         if lag_s != 0 and a.path is not None and a.v > 0:
-            poses.append(a.path.pose_at(a.s + a.v * lag_s))
+            poses.append(a.path_pose(a.s + a.v * lag_s))
         elif lag_s != 0 and a.walk is not None and (a.vx or a.vy):
             poses.append((a.x + a.vx * lag_s, a.y + a.vy * lag_s, a.yaw))
         else:
@@ -212,6 +245,15 @@ def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
             "is_ped": np.array([a.name == "pedestrian" for a in act], dtype=bool),
             "ident": np.array([a.ident for a in act], dtype=np.int64),
             "name": np.array([a.name for a in act], dtype=object)}
+
+
+def _lagged(objs: dict[str, np.ndarray], lag_s: float) -> dict[str, np.ndarray]:
+    """`objs` with every object moved by `lag_s` along its velocity (linear; lag_s is one 0.1 s step)."""
+    if lag_s == 0 or len(objs["yaw"]) == 0:
+        return objs
+    out = dict(objs)
+    out["xy"] = objs["xy"] + lag_s * objs["vxy"]
+    return out
 
 
 # --------------------------------------------------------------------------------------------- simulation
@@ -236,15 +278,24 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
         occ = Occupancy()
         junction_busy: dict[int, set[int]] = {}
         for a in agents:
-            if a.path is not None and a.active:
+            if a.path is not None and a.active and a.name != "bicycle":  # bicycles ride on the shoulder
                 _, fid, s_in = a.path.lane_at(a.s)
                 occ.add(fid, s_in, a.v, float(a.size[0]), a.ident)
                 ln = net.lanes[fid]
+                k = a.path.lane_at(a.s)[0]
+                if ln.kind == "lane" and k + 1 < len(a.path.fids):
+                    occ.next_turn[a.ident] = net.lanes[a.path.fids[k + 1]].turn
                 if ln.kind == "connector" and ln.lit:
                     junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
         _, efid, es_in = ego.path.lane_at(ego.s)
         occ.add(efid, es_in + 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
         eln = net.lanes[efid]
+        if ego.maneuver == "overtake" and eln.oncoming_fid is not None and float(ego.offset(np.array(ego.s))) > 0.8:
+            onc = net.lanes[eln.oncoming_fid]  # oncoming traffic sees the ego in its lane
+            occ.add(onc.fid, onc.length - es_in - 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
+        ek = ego.path.lane_at(ego.s)[0]
+        if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
+            occ.next_turn[-1] = net.lanes[ego.path.fids[ek + 1]].turn
         if eln.kind == "connector" and eln.lit:
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
         crosswalk_busy = {a.crosswalk for a in agents if a.name == "pedestrian" and a.crosswalk is not None
@@ -252,6 +303,8 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
         # traffic is advanced every `traffic_substeps` steps, to the end of its sub-step: on the steps in
         # between its state is ahead of time t by this much (negative lag)
         lag = -((cfg.traffic_substeps - step % cfg.traffic_substeps) % cfg.traffic_substeps) * dt
+        if step % cfg.traffic_substeps == 0:  # traffic state changes only on its own steps
+            objs_now = _objects(agents)
         # record frames (after warm-up, every 0.5 s)
         if step >= n_warm:
             ego_tr.append([ego.x, ego.y, ego.yaw, ego.v, ego.a, ego.yaw_rate])
@@ -260,11 +313,11 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             man_tr.append(ego.maneuver)
             if (step - n_warm) % per_frame == 0 and (step - n_warm) // per_frame < cfg.frames_per_log:
                 frame_steps.append(step - n_warm)
-                frames_objects.append(_objects(agents, lag))
+                frames_objects.append(_lagged(objs_now, lag))
                 near = [i for i in lit if np.hypot(i.center[0] - ego.x, i.center[1] - ego.y) < cfg.light_radius_m]
                 lights.append([(c, bool(net.light_state(c, t)[0])) for i in near for c in i.connector_fids])
         # ego
-        objs = _objects(agents, lag)
+        objs = _lagged(objs_now, lag)
         ego.step(t, dt, objs, occ, junction_busy, crosswalk_busy, decide=(step % 5 == 0))
         # vehicles
         if step % cfg.traffic_substeps == 0:
@@ -335,7 +388,8 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
             else:
                 red, t_red = net.light_state(ln.fid, t)
                 busy = junction_busy.get(ln.intersection_fid, set()) - {ln.phase}
-                busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident)
+                busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident) \
+                    or (ln.turn == "left" and must_yield(net, ln.fid, occ, a.ident))
                 t_clear = time_to_cover(start + ln.length + 0.5 * a.size[0] + 1.0 - a.s, a.v, 1.4, v0) + 0.5
                 if not red and not busy and t_red > t_clear:
                     a.committed.add(ln.fid)
@@ -353,7 +407,7 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
     if a.s >= a.path.length - 1.0:
         a.active = False
         return
-    a.x, a.y, a.yaw = a.path.pose_at(a.s)
+    a.x, a.y, a.yaw = a.path_pose(a.s)
     a.vx, a.vy = a.v * math.cos(a.yaw), a.v * math.sin(a.yaw)
 
 

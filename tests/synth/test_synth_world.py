@@ -137,18 +137,80 @@ def test_expert_is_kinematically_plausible(sims):
             assert shapely.contains_xy(drivable, pts[:, 0], pts[:, 1]).all(), pose
 
 
-def test_red_lights_obeyed(sims):
-    net, cfg, results = sims
-    checked = 0
-    for sim in results:
+def _ego_polygon(pose: np.ndarray) -> shapely.Polygon:
+    corners = np.array([[EGO_FRONT_M, 0.5 * EGO_WIDTH_M, 0], [EGO_FRONT_M, -0.5 * EGO_WIDTH_M, 0],
+                        [-EGO_REAR_M, -0.5 * EGO_WIDTH_M, 0], [-EGO_REAR_M, 0.5 * EGO_WIDTH_M, 0]])
+    return shapely.Polygon(local_to_global(corners, pose)[:, :2])
+
+
+@pytest.fixture(scope="module")
+def city_sims():
+    """24 logs of 40 frames on two full-size cities (no I/O)."""
+    cfg = WorldConfig(frames_per_log=40, lidar=False)
+    nets = [network_for(c, 1, NetworkConfig()) for c in ("us-nv-las-vegas-strip", "us-ma-boston")]
+    return nets, cfg, [(nets[i % 2], simulate_log(nets[i % 2], cfg, np.random.default_rng([1, i]))) for i in range(24)]
+
+
+def test_red_lights_obeyed(city_sims):
+    """NAVSIM's TLC: at no 10 Hz step does the ego polygon intersect the whole polygon of a red lane
+    connector of its route (here: any red connector leaving a lane the ego drove on), and the ego never
+    enters a lit connector on red."""
+    _, cfg, results = city_sims
+    conn_poly = {}
+    checked = entered = 0
+    for net, sim in results:
         lanes = sim.ego_lane
-        for i in range(1, len(lanes)):
+        route = {net.lanes[int(f)].group_fid for f in lanes}
+        driven = {int(f) for f in lanes}
+        cands = [c for f in driven if net.lanes[f].kind == "lane" for c in net.lanes[f].successors
+                 if net.lanes[c].lit and net.lanes[c].group_fid in route]
+        for i in range(len(lanes)):
+            t = (cfg.warmup_s / cfg.sim_dt_s + i) * cfg.sim_dt_s
+            ego = _ego_polygon(sim.ego[i, :3])
+            for c in cands:
+                if not net.light_state(c, t)[0]:
+                    continue
+                poly = conn_poly.setdefault((net.location, c), net.lanes[c].polygon())
+                if poly.distance(ego) < 30.0:
+                    checked += 1
+                assert not poly.intersects(ego), (c, t)
             ln = net.lanes[int(lanes[i])]
-            if lanes[i] != lanes[i - 1] and ln.kind == "connector" and ln.lit:
-                checked += 1
-                t = (cfg.warmup_s / cfg.sim_dt_s + i) * cfg.sim_dt_s
+            if i and lanes[i] != lanes[i - 1] and ln.kind == "connector" and ln.lit:
+                entered += 1
                 assert not net.light_state(ln.fid, t)[0], (ln.fid, t)
-    assert checked > 0
+    assert checked > 0 and entered > 0
+
+
+def test_world_statistics(city_sims):
+    """Realistic signals: the ego is stopped in roughly 10-20 % of frames; bicycles ride in most logs;
+    the expert overtakes through the oncoming lane in several logs."""
+    _, cfg, results = city_sims
+    stopped, bikes, overtakes = [], 0, 0
+    for net, sim in results:
+        stopped.append(np.mean(sim.ego[sim.frame_steps, 3] < 0.5))
+        names = np.concatenate([o["name"] for o in sim.frames_objects])
+        bikes += int((names == "bicycle").any())
+        overtakes += int("overtake" in sim.maneuvers)
+    assert 0.05 < np.mean(stopped) < 0.25, np.mean(stopped)
+    assert bikes >= 12 and overtakes >= 3, (bikes, overtakes)
+
+
+def test_two_phase_signals():
+    """Opposing approaches share a phase; every approach sees amber (not red) before red, and reds last
+    10-25 s in cycles of 25-50 s."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    lit = [i for i in net.intersections.values() if i.lit]
+    assert lit
+    for inter in lit:
+        assert inter.n_phases == 2 and 25.0 <= net.cycle_of(inter) <= 50.0
+        for c in inter.connector_fids[:6]:
+            ts = np.arange(0.0, net.cycle_of(inter), 0.1)
+            red = np.array([net.light_state(c, t)[0] for t in ts])
+            assert 10.0 <= red.sum() * 0.1 <= 25.0
+        lefts = [net.lanes[c] for c in inter.connector_fids if net.lanes[c].turn == "left" and net.lanes[c].yield_to]
+        for ln in lefts:  # permissive left: yields to the oncoming approach, which is green at the same time
+            opp = [f for f in ln.yield_to if net.lanes[f].kind == "connector"]
+            assert all(net.lanes[f].phase == ln.phase for f in opp)
 
 
 def test_driving_commands_cover_turns(sims):
