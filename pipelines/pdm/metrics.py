@@ -406,13 +406,166 @@ def centerline_grid(map_index: "MapIndex", radius_m: float) -> SegmentGrid:
 
 
 # --------------------------------------------------------------------------------------------------
+# point-in-polygon raster: cells surely inside / surely outside a polygon, the rest decided by shapely
+# --------------------------------------------------------------------------------------------------
+
+# a cell is "unsure" when some boundary point is within this distance (m, per axis) of it: far above the
+# rounding of the cell arithmetic (~1e-9 m at UTM magnitudes), so a surely classified cell is exact
+_PIP_MARGIN_M = 1e-5
+_PIP_OUT, _PIP_IN, _PIP_UNSURE = 0, 1, 2
+
+
+@dataclass(frozen=True, eq=False)
+class PolygonRaster:
+    """A uniform grid over a polygon's bounds, each cell surely outside, surely inside or unsure.
+
+    Attributes (ny * nx cells, row-major from the lower-left corner):
+        origin (2,) lower-left corner; cell_m; nx, ny; state (ny, nx) int8: _PIP_OUT, _PIP_IN or _PIP_UNSURE.
+    """
+
+    origin: np.ndarray
+    cell_m: float
+    nx: int
+    ny: int
+    state: np.ndarray
+
+
+def build_polygon_raster(polygon, cell_m: float = 0.25, max_cells: int = 20_000) -> PolygonRaster | None:
+    """Classify the cells of a grid over a (valid) polygon for `points_in_polygons`.
+
+    Unsure cells are those within _PIP_MARGIN_M of a boundary edge (each edge is cut into pieces no
+    longer than a cell, every cell a piece's margin-grown bounding box overlaps is unsure). Any other
+    cell lies entirely in the interior or entirely in the exterior; which one is the parity of the
+    boundary crossings of its row's centre line to the right of it (crossing number with the half-open
+    rule; those crossings all lie in unsure cells, so the comparison is exact).
+
+    Args:
+        polygon: a shapely Polygon or MultiPolygon.
+        cell_m: cell size (m), doubled until the grid has at most max_cells cells.
+    Returns:
+        PolygonRaster, or None for an empty, invalid or non-polygonal geometry (callers use shapely).
+    """
+    if shapely.is_empty(polygon) or shapely.get_type_id(polygon) not in (3, 6) or not shapely.is_valid(polygon):
+        return None
+    coords, ring = shapely.get_coordinates(shapely.get_rings(shapely.get_parts(polygon)), return_index=True)
+    same = ring[:-1] == ring[1:]
+    a, b = coords[:-1][same], coords[1:][same]
+    m = _PIP_MARGIN_M
+    lo_b, hi_b = coords.min(axis=0), coords.max(axis=0)
+    if not (np.isfinite(lo_b).all() and np.isfinite(hi_b).all()) or np.abs(coords).max() > 1e8:
+        return None
+    cell = float(cell_m)
+    origin = lo_b - 2 * m
+    extent = hi_b + 2 * m - origin
+    while (extent[0] / cell + 1) * (extent[1] / cell + 1) > max_cells:
+        cell *= 2.0
+    nx, ny = int(extent[0] // cell) + 1, int(extent[1] // cell) + 1
+    a0, b0 = a - origin, b - origin  # local coordinates
+    # boundary pieces of length <= one cell
+    d = b0 - a0
+    n_piece = np.maximum(np.ceil(np.hypot(d[:, 0], d[:, 1]) / cell), 1).astype(np.int64)
+    e = np.repeat(np.arange(len(a0)), n_piece)
+    k = np.arange(n_piece.sum()) - np.repeat(np.cumsum(n_piece) - n_piece, n_piece)
+    t0 = (k / n_piece[e])[:, None]
+    t1 = ((k + 1) / n_piece[e])[:, None]
+    p0 = a0[e] + t0 * d[e]
+    p1 = a0[e] + t1 * d[e]
+    lim = np.array([nx - 1, ny - 1])
+    i0 = np.minimum(np.maximum(np.floor((np.minimum(p0, p1) - m) / cell).astype(np.int64), 0), lim)
+    i1 = np.minimum(np.maximum(np.floor((np.maximum(p0, p1) + m) / cell).astype(np.int64), 0), lim)
+    # every cell of each piece's grown box (at most 3 x 3 cells: a piece is no longer than a cell)
+    w = i1 - i0
+    span = w.max(axis=0) + 1
+    ox, oy = np.meshgrid(np.arange(span[0]), np.arange(span[1]))
+    ox, oy = ox.reshape(1, -1), oy.reshape(1, -1)
+    ok = (ox <= w[:, :1]) & (oy <= w[:, 1:])
+    flat = (i0[:, 1:] + oy) * nx + (i0[:, :1] + ox)
+    unsure = np.zeros(ny * nx, dtype=bool)
+    unsure[flat[ok]] = True
+    unsure = unsure.reshape(ny, nx)
+    # crossings of the row centre lines y_j = (j + 0.5) * cell (half-open rule on the edge's y range)
+    ylo, yhi = np.minimum(a0[:, 1], b0[:, 1]), np.maximum(a0[:, 1], b0[:, 1])
+    j_lo = np.ceil(ylo / cell - 0.5).astype(np.int64)  # first row with y_j >= ylo (same map for a shared vertex)
+    j_hi = np.ceil(yhi / cell - 0.5).astype(np.int64)
+    j_lo, j_hi = np.minimum(np.maximum(j_lo, 0), ny), np.minimum(np.maximum(j_hi, 0), ny)
+    cnt = np.maximum(j_hi - j_lo, 0)
+    ce = np.repeat(np.arange(len(a0)), cnt)
+    cj = np.repeat(j_lo, cnt) + np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    yc = (cj + 0.5) * cell
+    dye = d[ce, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.minimum(np.maximum((yc - a0[ce, 1]) / dye, 0.0), 1.0)
+    xc = a0[ce, 0] + t * d[ce, 0]
+    col = np.minimum(np.maximum(np.floor(xc / cell).astype(np.int64), 0), nx - 1)
+    # parity of the crossings strictly right of cell i (col > i): a reversed cumulative count per row
+    hist = np.bincount(cj * nx + col, minlength=ny * nx).reshape(ny, nx) & 1
+    parity = np.zeros((ny, nx), dtype=np.int8)
+    parity[:, :-1] = np.bitwise_xor.accumulate(hist[:, :0:-1], axis=1)[:, ::-1]
+    state = np.where(unsure, np.int8(_PIP_UNSURE), parity).astype(np.int8)
+    return PolygonRaster(origin=origin, cell_m=cell, nx=nx, ny=ny, state=state)
+
+
+def raster_state(raster: PolygonRaster, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Cell state (_PIP_OUT / _PIP_IN / _PIP_UNSURE) of points (N,) x, y; points off the grid are outside."""
+    cx = np.floor((x - raster.origin[0]) / raster.cell_m)
+    cy = np.floor((y - raster.origin[1]) / raster.cell_m)
+    on = (cx >= 0) & (cx < raster.nx) & (cy >= 0) & (cy < raster.ny)
+    out = np.zeros(len(x), dtype=np.int8)
+    out[on] = raster.state[cy[on].astype(np.int64), cx[on].astype(np.int64)]
+    return out
+
+
+# a raster is built (~1 ms) only where it pays off in one call: prepared shapely takes ~90 ns per point on a
+# box and ~150-260 ns on polygons of 16-300 vertices, a raster lookup ~45 ns
+_RASTER_MIN_POINTS = 5000
+_RASTER_MIN_VERTICES = 9
+
+
+def _raster_of(rasters: dict | None, polygons: np.ndarray, d: int, n_points: int) -> PolygonRaster | None:
+    """The cached raster of polygon d, built on the first call with at least _RASTER_MIN_POINTS points
+    (None, and shapely decides, for simple polygons of fewer than _RASTER_MIN_VERTICES vertices)."""
+    if rasters is None:
+        return None
+    if d in rasters:
+        return rasters[d]
+    if n_points < _RASTER_MIN_POINTS:
+        return None
+    poly = polygons[d]
+    rasters[d] = build_polygon_raster(poly) if shapely.get_num_coordinates(poly) >= _RASTER_MIN_VERTICES else None
+    return rasters[d]
+
+
+def strict_contains_xy(polygon, x: np.ndarray, y: np.ndarray, raster: PolygonRaster | None) -> np.ndarray:
+    """shapely.contains_xy(polygon, x, y) (boundary = outside), with surely classified cells from a raster.
+
+    Args:
+        polygon: (prepared) shapely polygon; x, y: (N,) coordinates; raster: its PolygonRaster or None.
+    Returns:
+        (N,) bool, identical to shapely.contains_xy.
+    """
+    if raster is None:
+        return shapely.contains_xy(polygon, x, y)
+    st = raster_state(raster, x, y)
+    inside = st == _PIP_IN
+    unsure = np.nonzero(st == _PIP_UNSURE)[0]
+    if len(unsure):
+        inside[unsure] = shapely.contains_xy(polygon, x[unsure], y[unsure])
+    return inside
+
+
+def pip_rasters(map_index: "MapIndex") -> dict:
+    """The (lazily filled) per-polygon raster cache of a MapIndex: {polygon index: PolygonRaster | None}."""
+    return map_index.__dict__.setdefault("_pip_rasters", {})
+
+
+# --------------------------------------------------------------------------------------------------
 # point-in-polygon (strict interior: shapely contains_xy / STRtree 'within' semantics)
 # --------------------------------------------------------------------------------------------------
 
 
 def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
                        poly_mask: np.ndarray, order: np.ndarray | None = None,
-                       any_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                       any_only: bool = False, rasters: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All (point, polygon) pairs with the point strictly inside the polygon.
 
     Args:
@@ -422,6 +575,7 @@ def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
         order: (N,) argsort of xy[:, 0] if already known (reused across layers).
         any_only: only "inside some polygon" matters: a point found inside one polygon is not tested
             against the others (each point is then reported once).
+        rasters: a per-polygon PolygonRaster cache (`pip_rasters`), filled on demand; None: shapely only.
     Returns:
         point indices (P,), polygon indices (P,).
     """
@@ -443,7 +597,7 @@ def points_in_polygons(xy: np.ndarray, polygons: np.ndarray, bounds: np.ndarray,
         sub = np.nonzero(keep)[0]
         if len(sub) == 0:
             continue
-        inside = shapely.contains_xy(polygons[d], xs[i0:i1][sub], yy[sub])
+        inside = strict_contains_xy(polygons[d], xs[i0:i1][sub], yy[sub], _raster_of(rasters, polygons, d, len(sub)))
         if done is not None:
             done[i0 + sub[inside]] = True
         sel = order[i0 + sub[inside]]
@@ -466,7 +620,8 @@ def points_in_layer(xy: np.ndarray, map_index: MapIndex, layer_mask: np.ndarray,
     out = np.zeros(len(xy), dtype=bool)
     if len(xy) == 0:
         return out
-    pi, _ = points_in_polygons(xy, map_index.polygons, map_index.bounds, layer_mask, order, any_only=True)
+    pi, _ = points_in_polygons(xy, map_index.polygons, map_index.bounds, layer_mask, order, any_only=True,
+                               rasters=pip_rasters(map_index))
     out[pi] = True
     return out
 
@@ -498,13 +653,15 @@ def ego_areas(coords: np.ndarray, map_index: MapIndex) -> EgoAreas:
     # corners in drivable polygons: a corner counts if inside any
     corner_order = np.argsort(corners[:, 0])  # any order of equal keys gives the same pairs
     center_order = np.argsort(centers[:, 0])
+    rasters = pip_rasters(map_index)
     pi, _ = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_drivable, corner_order,
-                               any_only=True)
+                               any_only=True, rasters=rasters)
     corner_in = np.zeros(len(corners), dtype=bool)
     corner_in[pi] = True
     non_drivable = ~corner_in.reshape(k, t, 4).all(axis=-1)
     # corners in lane polygons: per (pose, polygon) corner counts
-    pi, di = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_lane, corner_order)
+    pi, di = points_in_polygons(corners, map_index.polygons, map_index.bounds, map_index.is_lane, corner_order,
+                                rasters=rasters)
     if len(pi):
         key = (pi // 4) * d + di
         uk, counts = np.unique(key, return_counts=True)

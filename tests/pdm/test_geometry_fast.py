@@ -66,3 +66,79 @@ def test_points_near_polyline_equals_dwithin_including_borderline():
     ref = shapely.dwithin(line, shapely.points(pts), 0.5)
     assert (ours == ref).all()
     assert 0.1 < ref.mean() < 0.9
+
+
+# --------------------------------------------------------------------------------------------------
+# point-in-polygon raster (strict interior, shapely contains_xy semantics)
+# --------------------------------------------------------------------------------------------------
+
+from pipelines.pdm.metrics import (_PIP_IN, _PIP_OUT, _PIP_UNSURE, build_polygon_raster,  # noqa: E402
+                                   raster_state, strict_contains_xy)
+
+_OFF = np.array([664_000.0, 3_997_000.0])  # UTM-sized; dyadic offsets keep vertices / midpoints exact
+
+
+def _star(rng, n, r0, r1, centre):
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    rad = rng.uniform(r0, r1, n)
+    v = np.stack([np.cos(ang) * rad, np.sin(ang) * rad], -1)
+    return np.round(v * 8) / 8 + centre  # on a 1/8 m lattice: collinear / axis-parallel edges, shared y values
+
+
+def _queries(rng, poly, n_random):
+    b = shapely.bounds(poly)
+    c = shapely.get_coordinates(shapely.get_rings(shapely.get_parts(poly)))
+    mid = 0.5 * (c[:-1] + c[1:])  # exact edge midpoints on the lattice (and a few across ring joins)
+    quarter = 0.75 * c[:-1] + 0.25 * c[1:]
+    rnd = rng.uniform(b[:2] - 0.5, b[2:] + 0.5, (n_random, 2))
+    lattice = np.round(rng.uniform(b[:2] - 0.5, b[2:] + 0.5, (n_random, 2)) * 8) / 8  # on vertices' lattice
+    return np.concatenate([c, mid, quarter, rnd, lattice])
+
+
+def _check(poly, xy, cell_m):
+    shapely.prepare(poly)
+    r = build_polygon_raster(poly, cell_m)
+    assert r is not None
+    ref = shapely.contains_xy(poly, xy[:, 0], xy[:, 1])
+    ours = strict_contains_xy(poly, xy[:, 0], xy[:, 1], r)
+    assert (ours == ref).all()
+    st = raster_state(r, xy[:, 0], xy[:, 1])
+    assert ((st == _PIP_IN) <= ref).all() and ((st == _PIP_OUT) <= ~ref).all()
+    return st
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(3, 40), st.sampled_from([0.125, 0.25, 0.3, 1.0]),
+       st.booleans())
+def test_strict_contains_xy_equals_shapely_on_random_polygons(seed, n, cell_m, hole):
+    rng = np.random.default_rng(seed)
+    shell = _star(rng, n, 4.0, 12.0, _OFF)
+    holes = [_star(rng, 6, 0.5, 2.0, _OFF)] if hole else []
+    poly = shapely.make_valid(shapely.Polygon(shell, holes))  # may become a MultiPolygon / collection
+    if shapely.get_type_id(poly) not in (3, 6):
+        poly = shapely.Polygon(shell).convex_hull
+    _check(poly, _queries(rng, poly, 3000), cell_m)
+
+
+def test_raster_classifies_most_cells_and_touching_polygons_exactly():
+    rng = np.random.default_rng(3)
+    # a curved lane-like polygon with many vertices, and two boxes sharing an edge (the shared edge is outside both)
+    s = np.linspace(0, 100, 300)
+    left = np.stack([s, 3 * np.sin(s / 20) + 1.75], -1) + _OFF
+    right = np.stack([s, 3 * np.sin(s / 20) - 1.75], -1) + _OFF
+    lane = shapely.Polygon(np.concatenate([left, right[::-1]]))
+    xy = _queries(rng, lane, 20_000)
+    st = _check(lane, xy, 0.25)
+    assert (st == _PIP_UNSURE).mean() < 0.25 and (st == _PIP_IN).any() and (st == _PIP_OUT).any()
+    a, b = shapely.box(*(_OFF - 5), *(_OFF + [0, 5])), shapely.box(*(_OFF - [0, 5]), *(_OFF + 5))
+    edge = np.stack([np.full(50, _OFF[0]), _OFF[1] + np.linspace(-6, 6, 50)], -1)
+    for p in (a, b):
+        _check(p, np.concatenate([edge, _queries(rng, p, 500)]), 0.5)
+        assert not strict_contains_xy(p, edge[:, 0], edge[:, 1], build_polygon_raster(p, 0.5)).any()
+
+
+def test_raster_refuses_invalid_and_empty_geometry():
+    bowtie = shapely.Polygon([(0, 0), (2, 2), (2, 0), (0, 2)])
+    assert build_polygon_raster(bowtie) is None
+    assert build_polygon_raster(shapely.Polygon()) is None
+    assert build_polygon_raster(shapely.LineString([(0, 0), (1, 1)])) is None
