@@ -19,7 +19,7 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, IDMParams, LanePath, Occupancy,
-                      exit_blocked, must_yield, idm_accel, time_to_cover)
+                      exit_blocked, must_yield, idm_accel, time_to_cover, draw_wander, wander_at)
 
 
 @dataclass(frozen=True)
@@ -29,9 +29,11 @@ class ExpertConfig:
     max_accel_mps2: float = 2.0
     max_decel_mps2: float = 3.0
     emergency_decel_mps2: float = 4.0
-    max_jerk_mps3: float = 2.5
+    max_jerk_mps3: float = 2.0
     emergency_jerk_mps3: float = 5.0
-    max_lateral_accel_mps2: float = 1.8
+    #: curve speeds (and the speed at which a junction is crossed): a gentle 1.25 m/s^2, as drivers take
+    #: corners; NAVSIM's LQR re-simulation of the 0.5 s poses (from zero steering) then stays in the lane
+    max_lateral_accel_mps2: float = 1.25
     max_steer_rad: float = 0.6
     max_steer_rate_radps: float = 0.35
     lookahead_min_m: float = 5.0
@@ -39,12 +41,16 @@ class ExpertConfig:
     stop_margin_m: float = 1.0
     clear_margin_s: float = 1.0
     plan_horizon_m: float = 160.0
-    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.5, comfort_decel_mps2=2.0)
-    stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.5, comfort_decel_mps2=2.0)
+    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
+    stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     static_extra_gap_m: float = 5.0
     soft_stop_s: float = 0.8
     pass_clearance_m: float = 0.7
+    #: smooth lateral wander about the reference (sum of two sinusoids in distance travelled): drivers do
+    #: not ride the centreline to the millimetre; amplitudes (m) and wavelengths (m) are drawn per log
+    wander_amplitude_m: tuple[float, float] = (0.06, 0.12)
+    wander_wavelength_m: tuple[float, float] = (35.0, 110.0)
 
 
 def smoothstep5(u: np.ndarray) -> np.ndarray:
@@ -75,6 +81,8 @@ class Ego:
         self.maneuver_end_s = 0.0
         self.lane_fid = start_fid
         self.ref_heading = h
+        self.odo = 0.0
+        self.wander = draw_wander(rng, cfg.wander_amplitude_m, cfg.wander_wavelength_m)
 
     # ------------------------------------------------------------------ planning
     def _choose_out(self, rb_fid: int, from_lane: int | None = None) -> int:
@@ -239,7 +247,7 @@ class Ego:
         ld = max(cfg.lookahead_min_m, cfg.lookahead_gain_s * self.v + 3.0)
         st = self.s + ld
         tx, ty, th = p.pose_at(st)
-        d = float(self.offset(np.array(st)))
+        d = float(self.offset(np.array(st))) + wander_at(self.wander, self.odo + ld)[0]
         tx, ty = tx - d * np.sin(th), ty + d * np.cos(th)
         alpha = np.arctan2(ty - self.y, tx - self.x) - self.yaw
         alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
@@ -255,6 +263,7 @@ class Ego:
         self.y += v_mid * np.sin(yaw_mid) * dt
         self.yaw = float(np.arctan2(np.sin(self.yaw + self.yaw_rate * dt), np.cos(self.yaw + self.yaw_rate * dt)))
         self.v, self.a = v_new, acc
+        self.odo += v_mid * dt
         self._trim()
 
     # ------------------------------------------------------------------ constraints

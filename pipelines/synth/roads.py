@@ -53,6 +53,7 @@ class NetworkConfig:
     lanes_per_direction_probs: tuple[float, ...] = (0.35, 0.45, 0.2)
     shoulder_width_m: float = 2.4
     walkway_width_m: float = 3.0
+    #: junction size beyond the widest arm (sets the corner radii; 9.5 m gave gentler turns but long queues)
     junction_margin_m: float = 7.0
     crosswalk_probability: float = 0.35
     crosswalk_width_m: float = 4.0
@@ -536,7 +537,7 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
                 p0, p3 = la.xy[-1], lb.xy[0]
                 h0, h3 = la.heading[-1], lb.heading[0]
                 dist = np.linalg.norm(p3 - p0)
-                k = dist * (0.39 if turn != "straight" else 0.35)
+                k = dist * (0.42 if turn != "straight" else 0.35)  # 0.42: curvature builds up from the ends
                 raw = cubic_bezier(p0, p0 + k * _unit(h0), p3 - k * _unit(h3), p3, 200)
                 xy = resample_polyline(raw, 0.5)
                 cs, ch, ck = polyline_frame(xy)

@@ -65,6 +65,24 @@ def idm_scalar(v: float, v0: float, gap: float, v_lead: float, p: IDMParams) -> 
     return p.max_accel_mps2 * (free - (s_star / max(gap, 0.1)) ** 2)
 
 
+def draw_wander(rng: np.random.Generator, amplitude_m: tuple[float, float], wavelength_m: tuple[float, float]
+                ) -> tuple[float, ...]:
+    """Parameters (a1, k1, p1, a2, k2, p2) of a smooth bounded lateral wander a1 sin(k1 s + p1) + a2 sin(k2 s + p2);
+    |wander| <= a_max + a_max / 2, its slope <= 2 pi a / wavelength (a few hundredths of a radian)."""
+    a1 = float(rng.uniform(*amplitude_m))
+    a2 = 0.5 * float(rng.uniform(*amplitude_m))
+    k1, k2 = (2.0 * np.pi / float(rng.uniform(*wavelength_m)) for _ in range(2))
+    p1, p2 = (float(rng.uniform(0.0, 2.0 * np.pi)) for _ in range(2))
+    return a1, k1, p1, a2, k2, p2
+
+
+def wander_at(w: tuple[float, ...], s: float) -> tuple[float, float]:
+    """(lateral offset m, its derivative d/ds) of the wander `w` (from `draw_wander`) at distance s."""
+    a1, k1, p1, a2, k2, p2 = w
+    return (a1 * math.sin(k1 * s + p1) + a2 * math.sin(k2 * s + p2),
+            a1 * k1 * math.cos(k1 * s + p1) + a2 * k2 * math.cos(k2 * s + p2))
+
+
 class LanePath:
     """Consecutive lanes/connectors as one polyline with arc length.
 
@@ -201,13 +219,22 @@ class Agent:
     v0_cache: tuple[int, float] | None = None
     walk_cache: tuple[np.ndarray, np.ndarray] | None = None
     lateral_m: float = 0.0             # path followers: offset from the lane centre (bicycles: the road edge)
+    wander: tuple[float, ...] | None = None  # path followers: smooth lateral wander (`draw_wander`)
 
     def path_pose(self, s: float) -> tuple[float, float, float]:
-        """(x, y, yaw) at path arc length s, shifted by `lateral_m` to the left of the lane centre."""
+        """(x, y, yaw) at path arc length s, shifted by `lateral_m` plus the wander to the left of the lane
+        centre; the yaw follows the shifted path (heading + atan of the wander's slope)."""
         x, y, h = self.path.pose_at(s)
-        if self.lateral_m:
-            x, y = x - self.lateral_m * math.sin(h), y + self.lateral_m * math.cos(h)
-        return x, y, h
+        d = self.lateral_m
+        if self.wander is not None:
+            dw, slope = wander_at(self.wander, s)
+            d += dw
+            h_out = h + math.atan(slope)
+        else:
+            h_out = h
+        if d:
+            x, y = x - d * math.sin(h), y + d * math.cos(h)
+        return x, y, h_out
 
 
 def place_on_walk(agent: Agent) -> None:

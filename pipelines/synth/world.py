@@ -24,7 +24,7 @@ from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
-                      Occupancy, exit_blocked, idm_scalar, must_yield, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
+                      Occupancy, draw_wander, exit_blocked, idm_scalar, must_yield, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -52,6 +52,8 @@ class WorldConfig:
     #: and a gap in the oncoming traffic (the expert overtakes through the oncoming lane)
     overtake_scenario_probability: float = 0.3
     max_bicycles: int = 3
+    #: other vehicles' and bicycles' lateral wander about their path (see `traffic.draw_wander`), metres
+    vehicle_wander_amplitude_m: tuple[float, float] = (0.05, 0.12)
     bicycle_speed_mps: tuple[float, float] = (3.5, 6.0)
     annotation_radius_m: float = 60.0
     light_radius_m: float = 150.0
@@ -221,8 +223,11 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         size = {"traffic_cone": [0.4, 0.4, 0.7], "generic_object": [0.8, 0.6, 1.0], "barrier": [0.5, 2.0, 1.0]}[name]
         agents.append(Agent(ident, name, np.array(size), float(p[0]), float(p[1]), float(rng.uniform(-np.pi, np.pi))))
         ident += 1
+    # every path follower wanders a little about its lane centre (smooth, bounded, heading along the motion)
+    wrng = np.random.default_rng(int(rng.integers(2 ** 62)))
     for a in agents:
         if a.path is not None:
+            a.wander = draw_wander(wrng, cfg.vehicle_wander_amplitude_m, cfg.expert.wander_wavelength_m)
             a.x, a.y, a.yaw = a.path_pose(a.s)
     return ego, agents
 
@@ -248,7 +253,7 @@ def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
 
 
 def _lagged(objs: dict[str, np.ndarray], lag_s: float) -> dict[str, np.ndarray]:
-    """`objs` with every object moved by `lag_s` along its velocity (linear; lag_s is one 0.1 s step)."""
+    """`objs` with every object moved forward by `lag_s` along its velocity (linear; at most one sub-step)."""
     if lag_s == 0 or len(objs["yaw"]) == 0:
         return objs
     out = dict(objs)
@@ -300,9 +305,9 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
         crosswalk_busy = {a.crosswalk for a in agents if a.name == "pedestrian" and a.crosswalk is not None
                           and a.active}
-        # traffic is advanced every `traffic_substeps` steps, to the end of its sub-step: on the steps in
-        # between its state is ahead of time t by this much (negative lag)
-        lag = -((cfg.traffic_substeps - step % cfg.traffic_substeps) % cfg.traffic_substeps) * dt
+        # traffic is advanced every `traffic_substeps` steps and its objects are captured at those steps
+        # (before advancing): on the steps in between the captured objects are this much behind time t
+        lag = (step % cfg.traffic_substeps) * dt
         if step % cfg.traffic_substeps == 0:  # traffic state changes only on its own steps
             objs_now = _objects(agents)
         # record frames (after warm-up, every 0.5 s)

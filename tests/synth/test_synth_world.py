@@ -219,8 +219,11 @@ def test_driving_commands_cover_turns(sims):
     assert total[0] > 0 and total[1] > 0 and total[2] > 0
 
 
-def test_tracks_are_stable(world):
-    log = read_log(list_logs(world / "navsim_logs" / "synth")[1])
+@pytest.mark.parametrize("log_index", [0, 1, 2])
+def test_tracks_are_stable(world, log_index):
+    """Tracks keep their tokens and move as their velocities say between every pair of frames (every
+    0.5 s frame lands on a different phase of the traffic sub-step, so a lag error shows here)."""
+    log = read_log(list_logs(world / "navsim_logs" / "synth")[log_index])
     seen: dict[str, list[tuple[int, np.ndarray, np.ndarray]]] = {}
     for k, f in enumerate(log.frames):
         a = f.annotations

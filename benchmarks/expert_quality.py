@@ -1,0 +1,124 @@
+"""Measurement: how well the synthetic world's expert ego scores on NAVSIM's metrics (v1 PDMS, v2 EPDMS).
+
+Generates a small world (`cddrive synth`, no LiDAR), extracts the expert trajectories (`cddrive extract`),
+builds the metric caches through `cddrive score` (v1 and v2), then re-scores every scene with the human
+penalty filter OFF (the expert is the human here, so the filter would hide its failures) and, for v2, the
+two-frame extended comfort chained over consecutive frames of each log (the simulated plan of the frame
+0.5 s earlier). Prints the mean sub-scores per benchmark and the failing frames per sub-score. This is a
+measurement, not a test. Real human driving on navtest scores about 0.95 PDMS (v1).
+
+Usage: python benchmarks/expert_quality.py [--logs 12] [--frames 40] [--seed 0] [--workers 2] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipelines.pdm.config import get_config  # noqa: E402
+from pipelines.pdm.scorer import score_trajectories, simulate_trajectories  # noqa: E402
+from pipelines.pdm.stages import subscore_columns  # noqa: E402
+from pipelines.pdm.store import MetricCacheStore  # noqa: E402
+
+CLI = [str(Path(sys.executable).parent / "cddrive")]  # the console script of this environment
+
+
+def _run(args: list[str]) -> None:
+    r = subprocess.run(CLI + args, capture_output=True, text=True, cwd=ROOT)
+    if r.returncode:
+        raise SystemExit(f"{' '.join(args[:1])} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+
+
+def build(d: Path, logs: int, frames: int, seed: int, workers: int) -> None:
+    """World, expert trajectories and the v1/v2 metric caches under `d`."""
+    root = d / "root"
+    _run(["synth", "--out", str(root), "--logs", str(logs), "--frames-per-log", str(frames), "--no-lidar",
+          "--seed", str(seed), "--workers", str(workers)])
+    _run(["extract", "--split", "synth_train", "--data-root", str(root), "--out", str(d / "x.parquet"),
+          "--workers", str(workers)])
+    t = pq.read_table(d / "x.parquet")
+    fp = t.column("future_poses").to_pylist()
+    pq.write_table(pa.table({"token": t.column("token"), "candidate": ["expert"] * len(fp),
+                             "poses": [np.asarray(p, dtype=np.float64).reshape(-1).tolist() for p in fp]}),
+                   d / "cand.parquet")
+    for b in ("v2", "v1"):
+        _run(["score", "--split", "synth_train", "--data-root", str(root), "--maps-root", str(root / "maps"),
+              "--trajectories", str(d / "cand.parquet"), "--out", str(d / f"s_{b}.parquet"), "--benchmark", b,
+              "--workers", str(workers), "--cache-dir", str(d / f"mc_{b}")])
+
+
+def score_filter_off(d: Path) -> dict[str, dict]:
+    """Per benchmark: mean sub-scores and per-frame rows, human filter off, v2 EC chained over frames."""
+    t = pq.read_table(d / "x.parquet").to_pydict()
+    order = sorted(range(len(t["token"])), key=lambda i: (t["log_name"][i], t["timestamp_us"][i]))
+    out = {}
+    for b in ("v2", "v1"):
+        cfg = get_config(b)
+        store = MetricCacheStore(d / f"mc_{b}", b)
+        cols: dict[str, list[float]] = {}
+        rows, prev = [], None
+        for i in order:
+            tok = t["token"][i]
+            if tok not in store:
+                prev = None
+                continue
+            ctx = store.load(tok)
+            poses = np.asarray(t["future_poses"][i], dtype=np.float64).reshape(1, -1, 3)
+            kw = {}
+            if b == "v2" and prev is not None and prev[0] == t["log_name"][i] \
+                    and t["timestamp_us"][i] - prev[1] == 500_000:
+                kw = dict(previous_states=prev[2], previous_t0_us=prev[1])
+            sub = subscore_columns(score_trajectories(ctx, poses, 0.5, cfg, human_filter=False, **kw))
+            if b == "v2":
+                prev = (t["log_name"][i], t["timestamp_us"][i], simulate_trajectories(ctx, poses, 0.5, cfg))
+            row = {k: float(v[0]) for k, v in sub.items()}
+            row.update(token=tok, log=t["log_name"][i], ts=int(t["timestamp_us"][i]))
+            rows.append(row)
+            for k, v in sub.items():
+                cols.setdefault(k, []).append(float(v[0]))
+        means = {k: float(np.nanmean(v)) for k, v in cols.items() if not all(x != x for x in v)}
+        out[b] = {"means": means, "rows": rows}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None, help="keep the world and caches here")
+    a = ap.parse_args()
+    d = a.out or Path(tempfile.mkdtemp(prefix="expert_quality_"))
+    d.mkdir(parents=True, exist_ok=True)
+    build(d, a.logs, a.frames, a.seed, a.workers)
+    res = score_filter_off(d)
+    (d / "expert_quality.json").write_text(json.dumps(res))
+    for b in ("v1", "v2"):
+        m = res[b]["means"]
+        print(f"{b} ({len(res[b]['rows'])} scenes, human filter off): "
+              + "  ".join(f"{k} {v:.4f}" for k, v in sorted(m.items())))
+    rows = res["v2"]["rows"]
+    t0: dict[str, int] = {}
+    for r in rows:
+        t0[r["log"]] = min(t0.get(r["log"], r["ts"]), r["ts"])
+    for k in sorted(set(rows[0]) - {"token", "log", "ts", "score", "progress_m", "ego_progress",
+                                     "multiplicative_metrics_prod"} if rows else ()):
+        bad = [(r["log"].split("_")[-3], (r["ts"] - t0[r["log"]]) // 500_000 + 3) for r in rows
+               if r.get(k) == r.get(k) and r.get(k, 1.0) < 1.0]
+        print(f"  failing {k}: {len(bad)} {bad[:12]}")
+    print(f"world and scores in {d}")
+
+
+if __name__ == "__main__":
+    main()
