@@ -1,11 +1,13 @@
 """Benchmark: metric-cache build time per scene and scoring time for 256 candidates per scene.
 
-Prints ours next to NAVSIM's when `navsim` is importable (its MetricCacheProcessor on the same scenes is
-not re-run here: use /work/ref/ref_score.py for that), else next to the reference figures of issue 3
-(NAVSIM on a 2-core machine: 0.6 s/scene cache, 41 ms/candidate, 10.5 s per 256 candidates), plus the
-projected single-process time of a navtrain-sized run (100,000 scenes x 256 candidates).
+Prints ours next to NAVSIM measured in the same run when `navsim` is importable (its MetricCacheProcessor on
+the first --navsim-scenes scenes, and one `pdm_score` call per candidate for --navsim-candidates candidates,
+the way NAVSIM evaluates; the installed NAVSIM decides the version: main = v2, tag v1.1 = v1), else next to
+the reference figures of issue 3 (NAVSIM on a 2-core machine: 0.6 s/scene cache, 41 ms/candidate, 10.5 s
+per 256 candidates), plus the projected single-process time of a navtrain-sized run (100,000 x 256).
 
-Usage: python benchmarks/bench_metric_cache.py [--root FIXTURE_ROOT] [--benchmark v2] [--repeats 3]
+Usage: python benchmarks/bench_metric_cache.py [--root DATA_ROOT] [--split mini] [--benchmark v2] [--repeats 3]
+       (DATA_ROOT holds navsim_logs/<split>/ and maps/: the fixture by default, or a `cddrive synth` world)
 """
 from __future__ import annotations
 
@@ -28,6 +30,74 @@ from pipelines.scenes.logs import list_logs, read_log  # noqa: E402
 from pipelines.scenes.maps import load_map  # noqa: E402
 
 NAVSIM_REF = {"cache_s_per_scene": 0.6, "score_s_per_candidate": 0.041, "score_s_per_256": 10.5}
+
+
+def navsim_timings(maps_root: Path, log_dicts: list, windows: list, cands: np.ndarray) -> dict[str, float]:
+    """NAVSIM's own metric cache and per-candidate `pdm_score` on the same scenes (needs navsim importable)."""
+    import os
+    import shutil
+    import tempfile
+
+    if not os.access(maps_root, os.W_OK) or not (os.stat(maps_root).st_mode & 0o200):
+        copy = Path(tempfile.mkdtemp()) / "maps"  # nuPlan's map DB writes .maplocks into the root
+        shutil.copytree(maps_root, copy)
+        maps_root = copy
+    os.environ["NUPLAN_MAPS_ROOT"] = str(maps_root)  # read by navsim at import time
+    import importlib.util as iu
+
+    import navsim
+    from hydra.utils import instantiate
+    from navsim.common.dataclasses import Scene, SensorConfig, Trajectory
+    from navsim.evaluate import pdm_score as nps
+    from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
+    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
+    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+    from omegaconf import OmegaConf
+
+    v2 = iu.find_spec("navsim.traffic_agents_policies") is not None
+    cfg_dir = Path(navsim.__file__).parent / "planning" / "script" / "config"
+    if v2:
+        cfg = OmegaConf.create({
+            "proposal_sampling": OmegaConf.load(cfg_dir / "common" / "default_common.yaml").proposal_sampling,
+            "simulator": OmegaConf.load(cfg_dir / "pdm_scoring" / "default_run_pdm_score.yaml").simulator,
+            "scorer": OmegaConf.load(cfg_dir / "pdm_scoring" / "scorer" / "pdm_scorer.yaml"),
+            "policy": OmegaConf.load(cfg_dir / "common" / "traffic_agents_policy" /
+                                     "log_replay_traffic_agents.yaml").non_reactive})
+        simulator, scorer = instantiate(cfg.simulator), instantiate(cfg.scorer)
+        policy = instantiate(cfg.policy, simulator.proposal_sampling)
+        proc = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
+    else:
+        params = OmegaConf.load(cfg_dir / "pdm_scoring" / "default_scoring_parameters.yaml")
+        simulator, scorer, policy = instantiate(params.simulator), instantiate(params.scorer), None
+        proc = MetricCacheProcessor(Path(tempfile.mkdtemp()), True)
+    t_cache = t_score = 0.0
+    n_scored = 0
+    for w in windows:
+        dicts = log_dicts[w.log.name][w.start:w.start + 14]
+        t = time.perf_counter()
+        scene = Scene.from_scene_dict_list(dicts, None, num_history_frames=4, num_future_frames=10,
+                                           sensor_config=SensorConfig.build_no_sensors())
+        mc = proc.compute_metric_cache(NavSimScenario(scene, map_root=str(maps_root), map_version="nuplan-maps-v1.0"))
+        if not v2:  # v1.1 writes the lzma pickle and returns its index entry
+            import lzma
+            import pickle
+            with lzma.open(mc.file_name, "rb") as fh:
+                mc = pickle.load(fh)
+        t_cache += time.perf_counter() - t
+        t = time.perf_counter()
+        for poses in cands:
+            traj = Trajectory(poses, TrajectorySampling(num_poses=8, interval_length=0.5))
+            if v2:
+                nps.pdm_score(metric_cache=mc, model_trajectory=traj, future_sampling=simulator.proposal_sampling,
+                              simulator=simulator, scorer=scorer, traffic_agents_policy=policy)
+            else:
+                nps.pdm_score(metric_cache=mc, model_trajectory=traj, future_sampling=simulator.proposal_sampling,
+                              simulator=simulator, scorer=scorer)
+        t_score += time.perf_counter() - t
+        n_scored += len(cands)
+    per_cand = t_score / n_scored
+    return {"version": "v2" if v2 else "v1", "cache_s_per_scene": t_cache / len(windows),
+            "score_s_per_candidate": per_cand, "score_s_per_256": per_cand * K}
 NAVTRAIN_SCENES, K = 100_000, 256
 
 
@@ -37,6 +107,8 @@ def main() -> None:
     ap.add_argument("--split", default="mini")
     ap.add_argument("--benchmark", default="v2", choices=["v1", "v2"])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--navsim-scenes", type=int, default=3)
+    ap.add_argument("--navsim-candidates", type=int, default=8)
     args = ap.parse_args()
     root = Path(args.root)
     windows = []
@@ -64,17 +136,24 @@ def main() -> None:
             score_trajectories(c, vocab, 0.5, pdm)
     score_s = (time.perf_counter() - t) / (args.repeats * len(ctxs))
 
-    navsim = importlib.util.find_spec("navsim") is not None
-    ref_label = "NAVSIM (importable; figures of issue 3)" if navsim else "NAVSIM (issue 3 reference)"
-    rows = [("metric cache, s / scene", cache_s, NAVSIM_REF["cache_s_per_scene"]),
-            ("scoring 256 candidates, s / scene", score_s, NAVSIM_REF["score_s_per_256"]),
-            ("scoring, ms / candidate", 1e3 * score_s / K, 1e3 * NAVSIM_REF["score_s_per_candidate"])]
+    ref, ref_label = NAVSIM_REF, "NAVSIM (issue 3 reference)"
+    if importlib.util.find_spec("navsim") is not None:
+        from pipelines.scenes.logs import load_frame_dicts
+        sub = windows[:: max(1, len(windows) // args.navsim_scenes)][:args.navsim_scenes]
+        dicts = {w.log.name: load_frame_dicts(w.log.path) for w in sub}
+        ref = navsim_timings(root / "maps", dicts, sub, vocab[:args.navsim_candidates])
+        ref_label = f"NAVSIM {ref['version']} (this run, {len(sub)} scenes)"
+        if ref["version"] != args.benchmark:
+            ref_label += f" [installed navsim is {ref['version']}]"
+    rows = [("metric cache, s / scene", cache_s, ref["cache_s_per_scene"]),
+            ("scoring 256 candidates, s / scene", score_s, ref["score_s_per_256"]),
+            ("scoring, ms / candidate", 1e3 * score_s / K, 1e3 * ref["score_s_per_candidate"])]
     print(f"{len(windows)} scenes ({args.split}), benchmark {args.benchmark}, single process")
     print(f"{'':38s} {'cddrive':>10s} {ref_label:>40s} {'speed-up':>9s}")
-    for name, ours, ref in rows:
-        print(f"{name:38s} {ours:10.4f} {ref:40.4f} {ref / ours:8.1f}x")
+    for name, ours, theirs in rows:
+        print(f"{name:38s} {ours:10.4f} {theirs:40.4f} {theirs / ours:8.1f}x")
     ours_h = NAVTRAIN_SCENES * (cache_s + score_s) / 3600
-    ref_h = NAVTRAIN_SCENES * (NAVSIM_REF["cache_s_per_scene"] + NAVSIM_REF["score_s_per_256"]) / 3600
+    ref_h = NAVTRAIN_SCENES * (ref["cache_s_per_scene"] + ref["score_s_per_256"]) / 3600
     print(f"projected navtrain ({NAVTRAIN_SCENES:,} scenes x {K}): cddrive {ours_h:.1f} h, NAVSIM {ref_h:.1f} h "
           f"(one core)")
 

@@ -1,6 +1,6 @@
 """Parity of our metric cache with NAVSIM's own MetricCacheProcessor (v2, main @ 0a380a9) on the fixture.
 
-Needs `navsim` and `nuplan` importable (e.g. the reference environment /work/ref/venv); skipped otherwise.
+Needs `navsim` and `nuplan` importable(an environment with upstream NAVSIM installed); skipped otherwise.
 Run with `-m navsim`. Compares, per scene: route lanes, centerline, drivable map (tokens, types), the 10 Hz
 observation (tokens and boxes per step), red lights per step and the PDM-Closed poses.
 """
