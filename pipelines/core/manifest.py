@@ -31,8 +31,9 @@ class Manifest:
     counts: dict[str, Any] = field(default_factory=dict)
     created: str = ""
 
-    def require(self, *, stage: str | None = None, source: Path | None = None, **dims: Any) -> None:
-        """Raise ManifestMismatchError unless the stage and every given dimension match."""
+    def require(self, *, stage: str | None = None, source: Path | None = None, fix: str | None = None,
+                **dims: Any) -> None:
+        """Raise ManifestMismatchError unless the stage and every given dimension match (`fix`: the advice)."""
         where = f" ({source})" if source else ""
         if stage is not None and self.stage != stage:
             raise ManifestMismatchError(
@@ -44,7 +45,7 @@ class Manifest:
             if have != want:
                 raise ManifestMismatchError(
                     f"input{where} has {key} = {have!r}", expected=f"{key} = {want!r}",
-                    fix=f"rebuild the input with {key} = {want!r}, or run this stage with the input's {key}")
+                    fix=fix or f"rebuild the input with {key} = {want!r}, or run this stage with the input's {key}")
 
 
 def write_manifest(directory: str | Path, stage: str, config: Any, *, inputs: dict[str, Any] | None = None,

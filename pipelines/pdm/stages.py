@@ -18,6 +18,7 @@ as the scorer's `score_trajectories` computes it.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import time
@@ -419,9 +420,16 @@ def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | P
     """
     t0 = time.perf_counter()
     vocab = check_pose_array(vocab, vocab_source or "vocabulary")
+    out_dir = Path(out_dir)
+    vocab_hash = hashlib.sha256(np.ascontiguousarray(vocab).tobytes()).hexdigest()[:16]
+    targets_dims = {"benchmark": config.benchmark, "K": int(vocab.shape[0]), "n": int(vocab.shape[1]),
+                    "interval_s": config.vocab_interval_s, "vocab_sha256": vocab_hash}
+    if (out_dir / "manifest.json").is_file() and not config.overwrite:  # finished shards are reused only
+        read_manifest(out_dir, stage=TARGETS_STAGE).require(  # for the same vocabulary and version
+            source=out_dir, fix="these targets were made from another vocabulary or version: pass --overwrite "
+                                "to replace them, or choose another --out", **targets_dims)
     cache = build_metric_cache(split, maps_root, cache_dir, config, executor, progress)
     store = MetricCacheStore(cache_dir, config.benchmark)
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     shards = store.shard_paths()
     tasks = []
@@ -449,8 +457,7 @@ def cache_metrics(split: Split, maps_root: str | Path | None, cache_dir: str | P
     write_json_atomic(out_dir / SUMMARY_NAME, summary)
     manifest = write_manifest(out_dir, TARGETS_STAGE, config,
                               inputs={"cache_dir": str(cache_dir), "vocab": vocab_source, "split": split.name},
-                              dims={"benchmark": config.benchmark, "K": int(vocab.shape[0]),
-                                    "n": int(vocab.shape[1]), "interval_s": config.vocab_interval_s},
+                              dims=targets_dims,
                               counts={"scenes": summary["n_scenes"], "failures": len(cache.failures + failures)})
     if config.fail_fast and failures:
         raise DataFormatError(f"scoring stopped at the first failure: {failures[0].item}: {failures[0].reason}",

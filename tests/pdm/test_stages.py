@@ -119,3 +119,20 @@ def test_score_file_pairs_consecutive_frames_for_ec(fixture_root, tmp_path):
     v1 = stages.score_file(split, fixture_root / "maps", tmp_path / "cache1", tmp_path / "cv.npy",
                            tmp_path / "s1.parquet", stages.ScoreConfig("v1"), SERIAL)
     assert "two_frame_extended_comfort" not in v1.means and "comfort" in v1.means
+
+
+def test_targets_are_not_reused_for_another_vocabulary(split, fixture_root, tmp_path):
+    t = np.arange(1, 9) * 0.5
+    vocab = np.stack([np.stack([v * t, np.zeros(8), np.zeros(8)], axis=-1) for v in (5.0, 10.0)])
+    out, cache = tmp_path / "targets", tmp_path / "cache"
+    cfg = stages.MetricCacheStageConfig("v2")
+    stages.cache_metrics(split, fixture_root / "maps", cache, vocab, out, cfg, SERIAL)
+    again = stages.cache_metrics(split, fixture_root / "maps", cache, vocab, out, cfg, SERIAL)  # resumes
+    assert again.n_scenes == 2
+    with pytest.raises(ManifestMismatchError, match="--overwrite"):
+        stages.cache_metrics(split, fixture_root / "maps", cache, vocab[:1], out, cfg, SERIAL)
+    with pytest.raises(ManifestMismatchError, match="vocab_sha256"):  # same K, other entries
+        stages.cache_metrics(split, fixture_root / "maps", cache, vocab[::-1], out, cfg, SERIAL)
+    redone = stages.cache_metrics(split, fixture_root / "maps", cache, vocab[:1], out,
+                                  stages.MetricCacheStageConfig("v2", overwrite=True), SERIAL)
+    assert redone.vocab_size == 1 and stages.read_targets(out).num_rows == 2
