@@ -59,7 +59,8 @@ def pipeline(
                                                       "[cache_metrics] sections); see examples/synth_pipeline.toml."),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="Output directory [pipeline.out_dir]."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Parallel workers (0 = one per core)."),
-    fresh: bool = typer.Option(False, "--fresh", help="Regenerate the synthetic world even if it matches."),
+    fresh: bool = typer.Option(False, "--fresh", help="Redo every stage (the world, the metric cache and the "
+                                                      "targets) instead of reusing matching outputs."),
 ) -> None:
     """Run synth -> extract -> build-vocab -> cache-metrics and print the coverage and upper-bound tables."""
     toml = read_toml(config)
@@ -99,7 +100,7 @@ def pipeline(
 
     mcfg = layer_config(MetricCacheStageConfig, {"benchmark": pcfg.benchmark,
                                                  "vocab_interval_s": built.vocabulary.interval_s},
-                        toml.get("cache_metrics"))
+                        toml.get("cache_metrics"), {"overwrite": True if fresh else None})
     targets_split = resolve_split(pcfg.targets_split, root)
     targets_dir = base / f"targets_{mcfg.benchmark}"
     err.print(f"[4/4] cache-metrics ({mcfg.benchmark}): {targets_split.name} x {built.vocabulary.K} entries "
