@@ -1,8 +1,9 @@
 """`cddrive pipeline`: the whole chain on the synthetic world (or any data root) from one TOML file.
 
 synth -> extract -> build-vocab -> cache-metrics, each stage writing the files the next one reads
-(the same stage functions the single commands call). A stage whose output already exists with the
-same resolved config is reused, so a rerun resumes where the last one stopped.
+(the same stage functions the single commands call). A rerun reuses the world when its config matches and
+the metric-cache and target shards already written (for the same vocabulary); extract and build-vocab take
+seconds and are redone (deterministically). `--fresh` redoes everything.
 """
 from __future__ import annotations
 
