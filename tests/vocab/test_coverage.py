@@ -13,7 +13,7 @@ from vocab.coverage import CSV_COLUMNS, coverage_csv, coverage_rows, nearest_ent
 from vocab.png import decode_png
 from vocab.trajectories import write_trajectories
 
-from test_trajectories import make_table
+from tables import make_table
 
 
 def brute_force(expert, vocab):
