@@ -30,75 +30,26 @@ from pipelines.scenes.logs import list_logs, read_log  # noqa: E402
 from pipelines.scenes.maps import load_map  # noqa: E402
 
 NAVSIM_REF = {"cache_s_per_scene": 0.6, "score_s_per_candidate": 0.041, "score_s_per_256": 10.5}
+NAVTRAIN_SCENES, K = 100_000, 256
 
 
-def navsim_timings(maps_root: Path, log_dicts: list, windows: list, cands: np.ndarray) -> dict[str, float]:
+def navsim_timings(maps_root: Path, log_dicts: dict, windows: list, cands: np.ndarray) -> dict[str, float]:
     """NAVSIM's own metric cache and per-candidate `pdm_score` on the same scenes (needs navsim importable)."""
-    import os
-    import shutil
-    import tempfile
+    from pipelines.pdm.navsim_reference import NavsimReference
 
-    if not os.access(maps_root, os.W_OK) or not (os.stat(maps_root).st_mode & 0o200):
-        copy = Path(tempfile.mkdtemp()) / "maps"  # nuPlan's map DB writes .maplocks into the root
-        shutil.copytree(maps_root, copy)
-        maps_root = copy
-    os.environ["NUPLAN_MAPS_ROOT"] = str(maps_root)  # read by navsim at import time
-    import importlib.util as iu
-
-    import navsim
-    from hydra.utils import instantiate
-    from navsim.common.dataclasses import Scene, SensorConfig, Trajectory
-    from navsim.evaluate import pdm_score as nps
-    from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
-    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
-    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
-    from omegaconf import OmegaConf
-
-    v2 = iu.find_spec("navsim.traffic_agents_policies") is not None
-    cfg_dir = Path(navsim.__file__).parent / "planning" / "script" / "config"
-    if v2:
-        cfg = OmegaConf.create({
-            "proposal_sampling": OmegaConf.load(cfg_dir / "common" / "default_common.yaml").proposal_sampling,
-            "simulator": OmegaConf.load(cfg_dir / "pdm_scoring" / "default_run_pdm_score.yaml").simulator,
-            "scorer": OmegaConf.load(cfg_dir / "pdm_scoring" / "scorer" / "pdm_scorer.yaml"),
-            "policy": OmegaConf.load(cfg_dir / "common" / "traffic_agents_policy" /
-                                     "log_replay_traffic_agents.yaml").non_reactive})
-        simulator, scorer = instantiate(cfg.simulator), instantiate(cfg.scorer)
-        policy = instantiate(cfg.policy, simulator.proposal_sampling)
-        proc = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
-    else:
-        params = OmegaConf.load(cfg_dir / "pdm_scoring" / "default_scoring_parameters.yaml")
-        simulator, scorer, policy = instantiate(params.simulator), instantiate(params.scorer), None
-        proc = MetricCacheProcessor(Path(tempfile.mkdtemp()), True)
+    ref = NavsimReference(maps_root)
     t_cache = t_score = 0.0
-    n_scored = 0
     for w in windows:
-        dicts = log_dicts[w.log.name][w.start:w.start + 14]
         t = time.perf_counter()
-        scene = Scene.from_scene_dict_list(dicts, None, num_history_frames=4, num_future_frames=10,
-                                           sensor_config=SensorConfig.build_no_sensors())
-        mc = proc.compute_metric_cache(NavSimScenario(scene, map_root=str(maps_root), map_version="nuplan-maps-v1.0"))
-        if not v2:  # v1.1 writes the lzma pickle and returns its index entry
-            import lzma
-            import pickle
-            with lzma.open(mc.file_name, "rb") as fh:
-                mc = pickle.load(fh)
+        mc = ref.metric_cache(log_dicts[w.log.name][w.start:w.start + w.num_frames])
         t_cache += time.perf_counter() - t
         t = time.perf_counter()
         for poses in cands:
-            traj = Trajectory(poses, TrajectorySampling(num_poses=8, interval_length=0.5))
-            if v2:
-                nps.pdm_score(metric_cache=mc, model_trajectory=traj, future_sampling=simulator.proposal_sampling,
-                              simulator=simulator, scorer=scorer, traffic_agents_policy=policy)
-            else:
-                nps.pdm_score(metric_cache=mc, model_trajectory=traj, future_sampling=simulator.proposal_sampling,
-                              simulator=simulator, scorer=scorer)
+            ref.score(mc, poses)
         t_score += time.perf_counter() - t
-        n_scored += len(cands)
-    per_cand = t_score / n_scored
-    return {"version": "v2" if v2 else "v1", "cache_s_per_scene": t_cache / len(windows),
+    per_cand = t_score / (len(windows) * len(cands))
+    return {"version": ref.version, "cache_s_per_scene": t_cache / len(windows),
             "score_s_per_candidate": per_cand, "score_s_per_256": per_cand * K}
-NAVTRAIN_SCENES, K = 100_000, 256
 
 
 def main() -> None:

@@ -224,48 +224,25 @@ def navsim_seconds_per_candidate(root: Path, version: str, cands: np.ndarray, re
     Only run when `navsim` (with nuplan-devkit and hydra) is importable; mirrors
     tests/pdm/test_parity_navsim_scores.py. Returns None when it cannot run.
     """
-    try:
-        import os
-
-        os.environ.setdefault("NUPLAN_MAPS_ROOT", str(root / "maps"))
-        import navsim
-        from hydra.utils import instantiate
-        from navsim.common.dataclasses import Scene, SensorConfig, Trajectory
-        from navsim.evaluate import pdm_score as navsim_pdm_score
-        from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
-        from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
-        from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
-        from omegaconf import OmegaConf
-
-        from pipelines.scenes.logs import list_logs, load_frame_dicts
-    except ImportError:
-        return None
-    cfg_dir = Path(navsim.__file__).parent / "planning" / "script" / "config"
     if version != "v2":
         return None  # the reference figures are v2
-    cfg = OmegaConf.create({
-        "proposal_sampling": OmegaConf.load(cfg_dir / "common" / "default_common.yaml").proposal_sampling,
-        "simulator": OmegaConf.load(cfg_dir / "pdm_scoring" / "default_run_pdm_score.yaml").simulator,
-        "scorer": OmegaConf.load(cfg_dir / "pdm_scoring" / "scorer" / "pdm_scorer.yaml"),
-        "policy": OmegaConf.load(cfg_dir / "common" / "traffic_agents_policy" /
-                                 "log_replay_traffic_agents.yaml").non_reactive,
-    })
-    simulator, scorer = instantiate(cfg.simulator), instantiate(cfg.scorer)
-    policy = instantiate(cfg.policy, simulator.proposal_sampling)
-    processor = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
+    try:
+        from pipelines.pdm.navsim_reference import NavsimReference
+
+        ref = NavsimReference(root / "maps")
+    except ImportError:
+        return None
+    if ref.version != "v2":
+        return None
+    from pipelines.scenes.logs import list_logs, load_frame_dicts
+
     dicts = load_frame_dicts(list_logs(root / "navsim_logs" / "synth")[0])
-    scene = Scene.from_scene_dict_list(dicts[0:14], None, num_history_frames=4, num_future_frames=10,
-                                       sensor_config=SensorConfig.build_no_sensors())
-    mc = processor.compute_metric_cache(NavSimScenario(scene, map_root=str(root / "maps"),
-                                                       map_version="nuplan-maps-v1.0"))
+    mc = ref.metric_cache(dicts[0:14])
     n = min(len(cands), 16)  # a subset: NAVSIM takes tens of ms per candidate
 
     def run():
         for poses in cands[:n]:
-            navsim_pdm_score.pdm_score(metric_cache=mc, model_trajectory=Trajectory(
-                poses, TrajectorySampling(num_poses=8, interval_length=0.5)),
-                future_sampling=simulator.proposal_sampling, simulator=simulator, scorer=scorer,
-                traffic_agents_policy=policy)
+            ref.score(mc, poses)
 
     cpu, _ = _time(run, max(1, repeats // 3))
     return float(cpu.min()) / n

@@ -1,15 +1,10 @@
 """Parity of our metric cache with NAVSIM's own MetricCacheProcessor (v2, main @ 0a380a9) on the fixture.
 
-Needs `navsim` and `nuplan` importable(an environment with upstream NAVSIM installed); skipped otherwise.
+Needs `navsim` and `nuplan` importable (an environment with upstream NAVSIM installed); skipped otherwise.
 Run with `-m navsim`. Compares, per scene: route lanes, centerline, drivable map (tokens, types), the 10 Hz
 observation (tokens and boxes per step), red lights per step and the PDM-Closed poses.
 """
 from __future__ import annotations
-
-import os
-import pickle
-import shutil
-import stat
 
 import numpy as np
 import pytest
@@ -20,44 +15,37 @@ LOG_NAME = "2021.09.07.00.00.00_veh-99_00001_00020"
 
 
 @pytest.fixture(scope="module")
-def navsim_env(fixture_root, tmp_path_factory):
-    maps = fixture_root / "maps"
-    if not os.stat(maps).st_mode & stat.S_IWUSR:  # GPKGMapsDB writes .maplocks into the root
-        copy = tmp_path_factory.mktemp("maps") / "maps"
-        shutil.copytree(maps, copy)
-        maps = copy
-    os.environ["NUPLAN_MAPS_ROOT"] = str(maps)
+def navsim(fixture_root):
     pytest.importorskip("navsim")
     pytest.importorskip("nuplan")
-    return maps
+    from pipelines.pdm.navsim_reference import NavsimReference
+
+    ref = NavsimReference(fixture_root / "maps")
+    if ref.version != "v2":
+        pytest.skip("the installed navsim is v1.1; this compares v2 metric caches")
+    return ref
 
 
-def _navsim_caches(fixture_root):
-    from navsim.common.dataclasses import Scene, SensorConfig
-    from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
-    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
-    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+def _navsim_caches(navsim, fixture_root):
+    from pipelines.scenes.logs import load_frame_dicts
 
-    frames = pickle.load(open(fixture_root / "navsim_logs" / "mini" / f"{LOG_NAME}.pkl", "rb"))
-    proc = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
+    frames = load_frame_dicts(fixture_root / "navsim_logs" / "mini" / f"{LOG_NAME}.pkl")
     out = {}
     for start in range(0, len(frames) - 14 + 1):
-        scene = Scene.from_scene_dict_list(frames[start:start + 14], None, num_history_frames=4,
-                                           num_future_frames=10, sensor_config=SensorConfig.build_no_sensors())
-        scenario = NavSimScenario(scene, map_root=os.environ["NUPLAN_MAPS_ROOT"], map_version="nuplan-maps-v1.0")
-        out[scenario.token] = proc.compute_metric_cache(scenario)
+        mc = navsim.metric_cache(frames[start:start + 14])
+        out[frames[start + 3]["token"]] = mc
     return out
 
 
-def test_metric_cache_parity_v2(navsim_env, fixture_root):
+def test_metric_cache_parity_v2(navsim, fixture_root):
     from pipelines.pdm.cache import MetricCacheConfig, build_context
     from pipelines.scenes.filters import SceneFilter, scene_windows
     from pipelines.scenes.logs import read_log
     from pipelines.scenes.maps import load_map
 
-    ref = _navsim_caches(fixture_root)
+    ref = _navsim_caches(navsim, fixture_root)
     log = read_log(fixture_root / "navsim_logs" / "mini" / f"{LOG_NAME}.pkl")
-    nmap = load_map(navsim_env, log.map_location)
+    nmap = load_map(navsim.maps_root, log.map_location)
     for w in scene_windows(log, SceneFilter(frame_interval=1)):
         mc = ref[w.token]
         ctx = build_context(w, nmap, MetricCacheConfig("v2"))

@@ -13,9 +13,7 @@ discrete sub-scores must be identical, EP and the score within 1e-3.
 """
 from __future__ import annotations
 
-import importlib.util
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,10 +24,6 @@ DISCRETE = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direc
             "traffic_light_compliance", "time_to_collision_within_bound", "lane_keeping", "history_comfort",
             "comfort")
 MAX_SCENES = int(os.environ.get("CDDRIVE_PARITY_SCENES", "24"))
-
-
-def _version() -> str:
-    return "v2" if importlib.util.find_spec("navsim.traffic_agents_policies") else "v1"
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +38,6 @@ def world(tmp_path_factory):
     logs = int(os.environ.get("CDDRIVE_PARITY_LOGS", "4"))
     generate_world(SynthConfig(logs=logs, frames_per_log=20, maps=2, seed=7, lidar=False), root,
                    ExecutorConfig(kind="serial"))
-    os.environ["NUPLAN_MAPS_ROOT"] = str(root / "maps")  # NAVSIM reads it at import time of its dataclasses
     return root
 
 
@@ -70,42 +63,16 @@ def _candidates(human: np.ndarray, speed: float) -> np.ndarray:
 
 
 def test_scores_match_navsim(world):
-    import lzma
-    import pickle
-    import navsim
-    from hydra.utils import instantiate
-    from navsim.common.dataclasses import Scene, SensorConfig, Trajectory
-    from navsim.evaluate import pdm_score as navsim_pdm_score
-    from navsim.planning.metric_caching.metric_cache_processor import MetricCacheProcessor
-    from navsim.planning.scenario_builder.navsim_scenario import NavSimScenario
-    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
-    from omegaconf import OmegaConf
-
     from pipelines.pdm.cache import MetricCacheConfig, build_context
     from pipelines.pdm.config import get_config
+    from pipelines.pdm.navsim_reference import NavsimReference
     from pipelines.pdm.scorer import score_trajectories
     from pipelines.scenes.filters import SceneFilter, scene_windows
     from pipelines.scenes.logs import list_logs, load_frame_dicts, read_log
     from pipelines.scenes.maps import load_map
 
-    version = _version()
-    cfg_dir = Path(navsim.__file__).parent / "planning" / "script" / "config"
-    if version == "v2":
-        cfg = OmegaConf.create({
-            "proposal_sampling": OmegaConf.load(cfg_dir / "common" / "default_common.yaml").proposal_sampling,
-            "simulator": OmegaConf.load(cfg_dir / "pdm_scoring" / "default_run_pdm_score.yaml").simulator,
-            "scorer": OmegaConf.load(cfg_dir / "pdm_scoring" / "scorer" / "pdm_scorer.yaml"),
-            "policy": OmegaConf.load(cfg_dir / "common" / "traffic_agents_policy" /
-                                     "log_replay_traffic_agents.yaml").non_reactive,
-        })
-        simulator, scorer = instantiate(cfg.simulator), instantiate(cfg.scorer)
-        policy = instantiate(cfg.policy, simulator.proposal_sampling)
-        processor = MetricCacheProcessor(None, True, TrajectorySampling(num_poses=40, interval_length=0.1))
-    else:
-        params = OmegaConf.load(cfg_dir / "pdm_scoring" / "default_scoring_parameters.yaml")
-        simulator, scorer, policy = instantiate(params.simulator), instantiate(params.scorer), None
-        processor = MetricCacheProcessor(world / "navsim_metric_cache", True)  # v1.1 always writes the file
-
+    navsim = NavsimReference(world / "maps")
+    version = navsim.version
     ours_cfg = get_config(version)
     mismatches: list[str] = []
     n_scored = 0
@@ -116,33 +83,12 @@ def test_scores_match_navsim(world):
         for w in scene_windows(log, SceneFilter(frame_interval=3)):
             if n_scored >= MAX_SCENES:
                 break
-            scene = Scene.from_scene_dict_list(dicts[w.start:w.start + 14], None, num_history_frames=4,
-                                               num_future_frames=10, sensor_config=SensorConfig.build_no_sensors())
-            scenario = NavSimScenario(scene, map_root=str(world / "maps"), map_version="nuplan-maps-v1.0")
-            mc = processor.compute_metric_cache(scenario)
-            if version == "v1":  # v1.1 returns the index entry of the lzma pickle it wrote
-                with lzma.open(mc.file_name, "rb") as fh:
-                    mc = pickle.load(fh)
+            mc = navsim.metric_cache(dicts[w.start:w.start + w.num_frames])
             ctx = build_context(w, nmap, MetricCacheConfig(version))
             cands = _candidates(w.future_trajectory(8), float(np.hypot(*log.ego_velocity[w.current_index])))
             ours = score_trajectories(ctx, cands, 0.5, ours_cfg)
             for k, poses in enumerate(cands):
-                traj = Trajectory(poses, TrajectorySampling(num_poses=8, interval_length=0.5))
-                if version == "v2":
-                    df, _ = navsim_pdm_score.pdm_score(metric_cache=mc, model_trajectory=traj,
-                                                       future_sampling=simulator.proposal_sampling,
-                                                       simulator=simulator, scorer=scorer,
-                                                       traffic_agents_policy=policy)
-                    ref = df.iloc[0].to_dict()
-                    # one-stage final score with EC left out (run_pdm_score_one_stage: EC NaN -> weight 0)
-                    wm = np.asarray(ref["weighted_metrics"], dtype=np.float64)[:4]
-                    wa = np.asarray(ref["weighted_metrics_array"], dtype=np.float64)[:4]
-                    ref["score"] = float(ref["multiplicative_metrics_prod"]) * float((wm * wa).sum() / wa.sum())
-                else:
-                    res = navsim_pdm_score.pdm_score(metric_cache=mc, model_trajectory=traj,
-                                                     future_sampling=simulator.proposal_sampling,
-                                                     simulator=simulator, scorer=scorer)
-                    ref = {name: getattr(res, name) for name in res.__dataclass_fields__}
+                ref = navsim.score(mc, poses)
                 for name in DISCRETE:
                     mine = getattr(ours, name, None)
                     if name in ref and mine is not None and float(ref[name]) != float(mine[k]):
