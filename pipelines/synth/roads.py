@@ -55,6 +55,7 @@ class NetworkConfig:
     walkway_width_m: float = 3.0
     #: junction size beyond the widest arm (sets the corner radii; 9.5 m gave gentler turns but long queues)
     junction_margin_m: float = 7.0
+    junction_mouth_m: float = 8.0  # how far into each arm the intersection polygon reaches
     crosswalk_probability: float = 0.35
     crosswalk_width_m: float = 4.0
     carpark_probability: float = 0.25
@@ -584,8 +585,23 @@ def _build_junction(node, center, arms, lanes, roadblocks, intersections, stops,
         opp_lanes = roadblocks[arms[opp]["in"]].lane_fids
         conn.yield_to = tuple(list(opp_lanes) + [c for lf in opp_lanes for c in lanes[lf].successors
                                                  if lanes[c].turn != "left"])
-    # the junction's paved area reaches the kerbs: the connectors' hull widened by most of the shoulder
-    poly = shapely.union_all(pieces).convex_hull.buffer(0.8 * config.shoulder_width_m)
+    # the junction's paved area reaches the kerbs: the connectors' hull widened by most of the shoulder,
+    # plus each arm's mouth (its first / last `junction_mouth_m` of lanes out to the same shoulder width), so
+    # that a slightly wide turn whose corner cuts the kerb corner at the exit still lies on paved area
+    mouths = []
+    for arm in arms:
+        for rb_fid, first in ((arm["in"], False), (arm["out"], True)):
+            for lf in roadblocks[rb_fid].lane_fids:
+                ln = lanes[lf]
+                keep = ln.s <= config.junction_mouth_m if first else ln.s >= ln.s[-1] - config.junction_mouth_m
+                seg = ln.xy[keep]
+                if len(seg) >= 2:
+                    mouths.append(LineString(seg).buffer(0.5 * ln.width_m + 0.8 * config.shoulder_width_m,
+                                                          cap_style="flat"))
+    poly = shapely.union_all([shapely.union_all(pieces).convex_hull.buffer(0.8 * config.shoulder_width_m)]
+                             + mouths)
+    if poly.geom_type != "Polygon":
+        poly = poly.convex_hull
     n_groups = max(group) + 1 if group else 1
     lo_hi = [config.main_green_s] + [config.side_green_s] * (n_groups - 1)
     greens = tuple(float(rng.uniform(*r)) for r in lo_hi)
