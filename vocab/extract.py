@@ -35,7 +35,7 @@ from pipelines.core.failures import FAILURES_NAME, Failure, write_failures
 from pipelines.core.geometry import global_to_local
 from pipelines.core.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from pipelines.core.progress import NullProgress, Progress
-from pipelines.scenes.filters import SceneFilter, Split, scene_windows
+from pipelines.scenes.filters import SceneFilter, Split, limit_scenes, scene_windows
 from pipelines.scenes.logs import list_logs, read_log
 from pipelines.scenes.model import FRAME_INTERVAL_S, Log
 
@@ -339,21 +339,13 @@ def run_extract(split: Split, out: str | Path, config: ExtractConfig = ExtractCo
         progress.stop()
 
     # Sorted log order, then max_scenes across logs (as NAVSIM's loader stops).
-    failures: list[Failure] = []
-    parts: list[ExpertTrajectories] = []
-    remaining = sf.max_scenes
-    failed_logs = 0
-    for path in paths:
-        o = outcomes[str(path)]
-        failures.extend(o.failures)
-        failed_logs += o.table is None
-        if o.table is None or len(o.table) == 0 or (remaining is not None and remaining <= 0):
-            continue
-        table = o.table
-        if remaining is not None:
-            table = table.take(np.arange(min(remaining, len(table))))
-            remaining -= len(table)
-        parts.append(table)
+    ordered = [outcomes[str(path)] for path in paths]
+    failures: list[Failure] = [f for o in ordered for f in o.failures]
+    failed_logs = sum(o.table is None for o in ordered)
+    tables = [o.table for o in ordered if o.table is not None and len(o.table)]
+    parts: list[ExpertTrajectories] = [
+        table if len(rows) == len(table) else table.take(rows)
+        for table, rows in zip(tables, limit_scenes((np.arange(len(t)) for t in tables), sf))]
     if not parts:
         failed = f"; {len(failures)} input(s) failed (first: {failures[0].item}: {failures[0].reason})" \
             if failures else ""

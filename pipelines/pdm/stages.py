@@ -154,19 +154,14 @@ def _log_paths(split: Split) -> list[Path]:
 
 
 def _max_scene_tokens(paths: list[Path], scene_filter: SceneFilter) -> dict[str, tuple[str, ...]]:
-    """Per log file, the tokens kept under the filter's max_scenes (logs in sorted order)."""
+    """Per log file, the tokens kept under the filter's max_scenes (logs in sorted order; logs past the
+    limit are not read)."""
+    from pipelines.scenes.filters import limit_scenes
     from pipelines.scenes.logs import read_log
-    remaining = scene_filter.max_scenes
-    out: dict[str, tuple[str, ...]] = {}
-    for p in paths:
-        if remaining is not None and remaining <= 0:
-            out[str(p)] = ()
-            continue
-        ws = scene_windows(read_log(p), scene_filter)
-        if remaining is not None:
-            ws = ws[:remaining]
-            remaining -= len(ws)
-        out[str(p)] = tuple(w.token for w in ws)
+    out: dict[str, tuple[str, ...]] = {str(p): () for p in paths}
+    windows = (scene_windows(read_log(p), scene_filter) for p in paths)
+    for p, kept in zip(paths, limit_scenes(windows, scene_filter)):
+        out[str(p)] = tuple(w.token for w in kept)
     return out
 
 

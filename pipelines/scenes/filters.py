@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterable, Iterator, Sequence, TypeVar
 
 import yaml
 
@@ -24,6 +24,7 @@ from pipelines.core.atomic import write_text_atomic
 from pipelines.core.errors import ConfigError, DataFormatError, MissingDataError
 from .model import Log, SceneWindow
 
+T = TypeVar("T")
 SCENE_FILTER_TARGET = "navsim.common.dataclasses.SceneFilter"
 #: Built-in splits: every scene of a data folder with the default (non-overlapping) filter, as NAVSIM's
 #: `mini`, `trainval`, `test` splits use `all_scenes.yaml`.
@@ -135,15 +136,21 @@ def scene_windows(log: Log, scene_filter: SceneFilter) -> list[SceneWindow]:
     return out
 
 
-def limit_scenes(windows_per_log: Iterator[list[SceneWindow]], scene_filter: SceneFilter
-                 ) -> Iterator[list[SceneWindow]]:
-    """Apply `max_scenes` across logs (in the order given), as NAVSIM's loader stops loading."""
+def limit_scenes(scenes_per_log: Iterable[Sequence[T]], scene_filter: SceneFilter) -> Iterator[Sequence[T]]:
+    """Apply `max_scenes` across logs, in the order given, as NAVSIM's loader stops loading.
+
+    Args:
+        scenes_per_log: per log, its scenes in order (windows, token lists, row indices: anything sliceable);
+            consumed lazily, so logs after the limit are never produced (e.g. never read).
+    Yields:
+        Per log, the scenes kept; stops after the log that reaches the limit.
+    """
     remaining = scene_filter.max_scenes
-    for windows in windows_per_log:
+    for scenes in scenes_per_log:
         if remaining is not None:
-            windows = windows[:remaining]
-            remaining -= len(windows)
-        yield windows
+            scenes = scenes[:remaining]
+            remaining -= len(scenes)
+        yield scenes
         if remaining is not None and remaining <= 0:
             return
 

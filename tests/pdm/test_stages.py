@@ -136,3 +136,12 @@ def test_targets_are_not_reused_for_another_vocabulary(split, fixture_root, tmp_
     redone = stages.cache_metrics(split, fixture_root / "maps", cache, vocab[:1], out,
                                   stages.MetricCacheStageConfig("v2", overwrite=True), SERIAL)
     assert redone.vocab_size == 1 and stages.read_targets(out).num_rows == 2
+
+
+def test_max_scenes_is_applied_across_logs_in_order(fixture_root, tmp_path):
+    src = next((fixture_root / "navsim_logs" / "mini").glob("*.pkl"))
+    paths = [tmp_path / f"{name}.pkl" for name in ("a", "b", "c")]
+    for p in paths:
+        shutil.copy(src, p)
+    kept = stages._max_scene_tokens(paths, SceneFilter(frame_interval=1, max_scenes=9))
+    assert [len(kept[str(p)]) for p in paths] == [7, 2, 0]
