@@ -4,7 +4,6 @@ from __future__ import annotations
 import csv
 import functools
 import logging
-import sys
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence, TypeVar
 
@@ -114,9 +113,3 @@ def print_failures(failures: Sequence[Any], path: str | Path | None) -> None:
         err.print(f"  {f.item}: {f.error_type}: {f.reason}", highlight=False)
     if len(failures) > 10:
         err.print(f"  ... and {len(failures) - 10} more")
-
-
-def fail_if(condition: bool, message: str) -> None:
-    if condition:
-        err.print(f"[bold red]error[/]: {message}")
-        sys.exit(2)

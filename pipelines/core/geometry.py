@@ -64,20 +64,6 @@ def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return np.stack([x, y, h], axis=-1)
 
 
-def rotate_points(xy: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
-    """Rotate 2-D vectors counter-clockwise.
-
-    Args:
-        xy: (..., 2) vectors.
-        angle: (...) or scalar radians, broadcast against xy[..., 0].
-    Returns:
-        (..., 2) rotated vectors.
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
-
-
 def yaw_from_quaternion(q_wxyz: np.ndarray) -> np.ndarray:
     """Yaw of (w, x, y, z) quaternions, as pyquaternion's `yaw_pitch_roll[0]` gives it.
 
@@ -108,8 +94,3 @@ def quaternion_from_yaw(yaw: np.ndarray | float) -> np.ndarray:
     sign = np.where(w < 0, -1.0, 1.0)
     zeros = np.zeros_like(yaw)
     return np.stack([w * sign, zeros, zeros, z * sign], axis=-1)
-
-
-def unwrap_angle(angle: np.ndarray, axis: int = -1) -> np.ndarray:
-    """`np.unwrap` along an axis (radians), kept here so callers need not remember the period."""
-    return np.unwrap(np.asarray(angle, dtype=np.float64), axis=axis)

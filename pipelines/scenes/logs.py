@@ -21,7 +21,6 @@ import numpy as np
 
 from pipelines.core.atomic import atomic_path
 from pipelines.core.errors import DataFormatError, EmptySelectionError, MissingDataError
-from pipelines.core.geometry import quaternion_from_yaw, yaw_from_quaternion
 from .model import CAMERA_NAMES, KNOWN_NAMES, MAP_LOCATIONS, Annotations, Camera, Frame, Log
 
 logger = logging.getLogger(__name__)
@@ -358,10 +357,5 @@ def list_logs(log_dir: str | Path, log_names: Iterable[str] | None = None) -> li
     return paths
 
 
-def synthetic_ego_frame_fields(x: float, y: float, yaw: float) -> dict[str, np.ndarray]:
-    """Helper for writers: ego_translation and ego_rotation arrays from a planar pose."""
-    return {"ego_translation": np.array([x, y, 0.0]), "ego_rotation": quaternion_from_yaw(yaw)}
-
-
 __all__ = ["read_log", "write_log", "list_logs", "load_frame_dicts", "parse_frame", "frame_to_dict",
-           "REQUIRED_KEYS", "yaw_from_quaternion", "synthetic_ego_frame_fields"]
+           "REQUIRED_KEYS"]

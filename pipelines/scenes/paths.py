@@ -38,6 +38,3 @@ class DataPaths:
         maps = maps_root or os.environ.get(ENV_MAPS_ROOT) or root / "maps"
         return cls(data_root=root, maps_root=Path(maps).expanduser(),
                    splits_dir=Path(splits_dir).expanduser() if splits_dir else root / "splits")
-
-    def sensor_dir(self, data_split: str) -> Path:
-        return self.data_root / "sensor_blobs" / data_split
