@@ -88,11 +88,11 @@ def polygons_from_corners(corners: np.ndarray) -> np.ndarray:
     """shapely Polygons with ring corner0 -> corner1 -> corner2 -> corner3 -> corner0.
 
     Args:
-        corners: (N, 4, 2).
+        corners: (..., 4, 2).
     Returns:
-        (N,) polygons.
+        (...,) polygons.
     """
-    ring = np.concatenate([corners, corners[:, :1]], axis=1)
+    ring = np.concatenate([corners, corners[..., :1, :]], axis=-2)
     return shapely.polygons(ring)
 
 

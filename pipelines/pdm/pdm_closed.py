@@ -36,6 +36,7 @@ import numpy as np
 import shapely
 
 from .context import STATE_SIZE, SceneType, ScoringContext
+from .metrics import box_corners, polygons_from_corners
 from .route import PDMPath, normalize_angle, parallel_path
 
 VEHICLE, PEDESTRIAN, BICYCLE = "vehicle", "pedestrian", "bicycle"
@@ -72,32 +73,6 @@ class PDMClosedConfig:
     def observation_steps(self) -> int:
         # extend_observation_for_ttc: max(proposal + 1 s, trajectory) samples
         return max(self.proposal_steps + int(1 / self.interval_s), self.trajectory_steps)
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """Corners FL, RL, RR, FR of centred boxes.
-
-    Args:
-        boxes: (..., 5) (x, y, heading, length, width).
-    Returns:
-        (..., 4, 2).
-    """
-    b = np.asarray(boxes, dtype=np.float64)
-    c, s = np.cos(b[..., 2]), np.sin(b[..., 2])
-    hl, hw = b[..., 3] / 2.0, b[..., 4] / 2.0
-    lon = np.array([1.0, -1.0, -1.0, 1.0])
-    lat = np.array([1.0, 1.0, -1.0, -1.0])
-    dx = lon * hl[..., None]
-    dy = lat * hw[..., None]
-    x = b[..., 0, None] + dx * c[..., None] - dy * s[..., None]
-    y = b[..., 1, None] + dx * s[..., None] + dy * c[..., None]
-    return np.stack([x, y], axis=-1)
-
-
-def polygons_from_corners(corners: np.ndarray) -> np.ndarray:
-    """(...,) shapely Polygons from (..., 4, 2) corners (ring closed on the first corner)."""
-    ring = np.concatenate([corners, corners[..., :1, :]], axis=-2)
-    return shapely.polygons(ring)
 
 
 def ego_boxes(poses: np.ndarray, config: PDMClosedConfig = PDMClosedConfig()) -> np.ndarray:
