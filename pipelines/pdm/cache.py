@@ -33,8 +33,8 @@ from pipelines.scenes.model import SceneWindow
 from .config import get_config
 from .context import BENCHMARK_VERSIONS, STATE_SIZE, MapLayer, SceneType, ScoringContext
 from .observation import frame_boxes, interpolate_observation, red_lights_per_step
-from .pdm_closed import (Forecast, PDMClosedConfig, T0Objects, box_corners, ego_boxes, polygons_from_corners,
-                         run_pdm_closed)
+from .metrics import box_corners, polygons_from_corners
+from .pdm_closed import Forecast, PDMClosedConfig, T0Objects, ego_boxes, run_pdm_closed
 from .route import PDMPath, RouteError, centerline_path, correct_route, load_route, starting_lane
 
 #: horizon (s) of the 2 Hz annotations interpolated into the scoring observation, per version

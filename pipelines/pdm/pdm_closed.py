@@ -395,4 +395,4 @@ def _internal_config(pdm_config: Any, cfg: PDMClosedConfig) -> Any:
 
 
 __all__ = ["PDMClosedConfig", "Forecast", "T0Objects", "PDMClosedResult", "run_pdm_closed",
-           "box_corners", "ego_boxes", "polygons_from_corners", "STATE_SIZE"]
+           "ego_boxes", "STATE_SIZE"]
