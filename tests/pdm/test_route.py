@@ -8,7 +8,8 @@ from hypothesis import given, settings, strategies as st
 
 from pipelines.pdm import route as R
 from pipelines.pdm.cache import drivable_map, initial_state
-from pipelines.pdm.pdm_closed import box_corners, ego_boxes, polygons_from_corners
+from pipelines.pdm.metrics import box_corners, polygons_from_corners
+from pipelines.pdm.pdm_closed import ego_boxes
 
 from functools import lru_cache
 from pathlib import Path
