@@ -26,6 +26,20 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     return np.where(wrapped == -np.pi, np.pi, wrapped)
 
 
+def normalize_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to [-pi, pi] as atan2(sin, cos), the way nuPlan/PDM's `normalize_angle` does.
+
+    Numerically not the same as `wrap_angle` in the last bits; code that reproduces PDM uses this one.
+
+    Args:
+        angle: (...) radians.
+    Returns:
+        (...) radians in [-pi, pi].
+    """
+    a = np.asarray(angle, dtype=np.float64)
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
 def global_to_local(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Express global poses in the frame of `origin`.
 

@@ -24,6 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from pipelines.core.geometry import normalize_angle
 from pipelines.scenes.model import AGENT_NAMES, Frame
 
 #: interval of the 2 Hz source frames and of the 10 Hz observation (s)
@@ -33,11 +34,6 @@ RED_LIGHT_PREFIX = "red_light"
 #: nuPlan TrackedObjectType values: `TrackedObjects` keeps a frame's objects sorted (stably) by them
 TYPE_ORDER = {"vehicle": 0, "pedestrian": 1, "bicycle": 2, "traffic_cone": 3, "barrier": 4, "czone_sign": 5,
               "generic_object": 6, "ego": 7}
-
-
-def normalize_angle(angle: np.ndarray | float) -> np.ndarray:
-    a = np.asarray(angle, dtype=np.float64)
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 @dataclass(frozen=True, eq=False)

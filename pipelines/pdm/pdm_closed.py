@@ -37,7 +37,9 @@ import shapely
 
 from .context import STATE_SIZE, SceneType, ScoringContext
 from .metrics import box_corners, polygons_from_corners
-from .route import PDMPath, normalize_angle, parallel_path
+from pipelines.core.geometry import normalize_angle
+
+from .route import PDMPath, parallel_path
 
 VEHICLE, PEDESTRIAN, BICYCLE = "vehicle", "pedestrian", "bicycle"
 DYNAMIC_TYPES = (VEHICLE, PEDESTRIAN, BICYCLE)

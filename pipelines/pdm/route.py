@@ -32,6 +32,7 @@ from shapely.geometry import LineString, Point
 from shapely.ops import substring as _shapely_substring
 
 from pipelines.core.errors import MissingDataError
+from pipelines.core.geometry import normalize_angle
 
 HEADING_ERROR_THRESH_RAD = np.pi / 4
 DISPLACEMENT_ERROR_THRESH_M = 3.0
@@ -49,18 +50,6 @@ ROADBLOCK_CONNECTOR = "roadblock_connector"
 
 class RouteError(MissingDataError):
     """A scene's route cannot be resolved on its map (missing roadblock ids, no lanes, no start lane)."""
-
-
-def normalize_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Map angles to [-pi, pi] the way PDM does (atan2 of sine and cosine).
-
-    Args:
-        angle: (...) radians.
-    Returns:
-        (...) radians.
-    """
-    a = np.asarray(angle, dtype=np.float64)
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from pipelines.core.geometry import normalize_angle
+
 from ..core.errors import InvalidTrajectoryError
 from .config import PDMConfig
 from .context import STATE_SIZE, StateIndex
@@ -36,11 +38,6 @@ def principal_value(angle: np.ndarray) -> np.ndarray:
         (...) radians in [-pi, pi).
     """
     return np.mod(angle + np.pi, TWO_PI) - np.pi
-
-
-def normalize_angle(angle: np.ndarray) -> np.ndarray:
-    """atan2(sin, cos): wrap to [-pi, pi] (PDM `normalize_angle`)."""
-    return np.arctan2(np.sin(angle), np.cos(angle))
 
 
 # --------------------------------------------------------------------------------------------------
