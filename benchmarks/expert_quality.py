@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipelines.pdm.config import get_config  # noqa: E402
-from pipelines.pdm.scorer import score_trajectories, simulate_trajectories  # noqa: E402
+from pipelines.pdm.scorer import score_trajectories  # noqa: E402
 from pipelines.pdm.stages import subscore_columns  # noqa: E402
 from pipelines.pdm.store import MetricCacheStore  # noqa: E402
 
@@ -78,9 +78,10 @@ def score_filter_off(d: Path) -> dict[str, dict]:
             if b == "v2" and prev is not None and prev[0] == t["log_name"][i] \
                     and t["timestamp_us"][i] - prev[1] == 500_000:
                 kw = dict(previous_states=prev[2], previous_t0_us=prev[1])
-            sub = subscore_columns(score_trajectories(ctx, poses, 0.5, cfg, human_filter=False, **kw))
+            scored, states = score_trajectories(ctx, poses, 0.5, cfg, human_filter=False, return_states=True, **kw)
+            sub = subscore_columns(scored)
             if b == "v2":
-                prev = (t["log_name"][i], t["timestamp_us"][i], simulate_trajectories(ctx, poses, 0.5, cfg))
+                prev = (t["log_name"][i], t["timestamp_us"][i], states)
             row = {k: float(v[0]) for k, v in sub.items()}
             row.update(token=tok, log=t["log_name"][i], ts=int(t["timestamp_us"][i]))
             rows.append(row)

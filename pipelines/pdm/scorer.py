@@ -326,7 +326,8 @@ def score_trajectories(
     previous_t0_us: int | None = None,
     num_poses: int | None = None,
     human_filter: bool | None = None,
-) -> SubScores:
+    return_states: bool = False,
+) -> SubScores | tuple[SubScores, np.ndarray]:
     """Score K candidate trajectories of one scene with NAVSIM's evaluation semantics.
 
     Args:
@@ -339,8 +340,10 @@ def score_trajectories(
         previous_t0_us: the previous frame's t0 (EC overlap = round(dt / 0.1)); default 0.5 s.
         num_poses: expected n for the stated sampling.
         human_filter: v2 human penalty filter (default: config.human_penalty_filter, original scenes only).
+        return_states: also return the candidates' simulated states (K, 41, 11), e.g. as the next frame's
+            `previous_states`.
     Returns:
-        SubScores (K,): EP normalised per candidate against PDM-Closed only, score filled.
+        SubScores (K,): EP normalised per candidate against PDM-Closed only, score filled (and the states).
     Raises:
         ManifestMismatchError: context of another version. InvalidTrajectoryError: NaN/inf or mis-shaped poses.
     """
@@ -376,4 +379,5 @@ def score_trajectories(
             shift = int(round(dt_frames_s / config.dt_s))
         ec = two_frame_extended_comfort(states[1:1 + k], np.asarray(previous_states, dtype=np.float64), config, shift)
         agent = dataclasses.replace(agent, two_frame_extended_comfort=ec)
-    return aggregate(agent, config)
+    result = aggregate(agent, config)
+    return (result, states[1:1 + k]) if return_states else result

@@ -573,7 +573,7 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
     """
     t0 = time.perf_counter()
     from .config import get_config
-    from .scorer import score_trajectories, simulate_trajectories
+    from .scorer import score_trajectories
     per_token, shared = read_trajectories(traj_path)
     stage_cfg = MetricCacheStageConfig(benchmark=config.benchmark, fail_fast=config.fail_fast)
     cache = build_metric_cache(split, maps_root, cache_dir, stage_cfg, executor, progress)
@@ -607,10 +607,11 @@ def score_file(split: Split, maps_root: str | Path | None, cache_dir: str | Path
                     if prev is not None and 0 < ctx.t0_us - prev[0] <= EC_MAX_GAP_US and \
                             all(n in prev[1] for n in names):
                         prev_states, prev_t0 = prev[2][[prev[1][n] for n in names]], prev[0]
-                    states = simulate_trajectories(ctx, poses, config.interval_s, pdm_cfg)
+                scored, states = score_trajectories(ctx, poses, config.interval_s, pdm_cfg, previous_states=prev_states,
+                                                    previous_t0_us=prev_t0, return_states=True)
+                if with_ec:
                     previous[ctx.log_name] = (ctx.t0_us, {n: i for i, n in enumerate(names)}, states)
-                sub = subscore_columns(score_trajectories(ctx, poses, config.interval_s, pdm_cfg,
-                                                          previous_states=prev_states, previous_t0_us=prev_t0))
+                sub = subscore_columns(scored)
                 for name, arr in sub.items():
                     if not np.all(np.isfinite(arr)):
                         raise DataFormatError(f"scene {t}: non-finite {name} from the scorer")
