@@ -1,22 +1,19 @@
 """Shared pytest fixtures."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURE_CANDIDATES = [
-    Path(os.environ["CDDRIVE_FIXTURE_ROOT"]) if os.environ.get("CDDRIVE_FIXTURE_ROOT") else None,
-    REPO.parent / "shared" / "fixtures" / "navsim-mini",
-]
+#: The navsim-mini fixture, part of the repository (a copy of the project's shared fixture, with its README
+#: listing what upstream NAVSIM returned on it), so that a fresh clone runs every fixture test.
+FIXTURE_ROOT = REPO / "tests" / "data" / "navsim-mini"
 
 
 @pytest.fixture(scope="session")
 def fixture_root() -> Path:
-    """The navsim-mini fixture tree (maps/ and navsim_logs/mini/); skips the test when it is absent."""
-    for cand in FIXTURE_CANDIDATES:
-        if cand is not None and (cand / "maps").is_dir():
-            return cand
-    pytest.skip("navsim-mini fixture not found (set CDDRIVE_FIXTURE_ROOT)")
+    """The navsim-mini fixture tree (maps/ and navsim_logs/mini/) inside the repository."""
+    if not (FIXTURE_ROOT / "maps").is_dir():
+        pytest.fail(f"{FIXTURE_ROOT} is missing: it is part of the repository (restore it with git checkout)")
+    return FIXTURE_ROOT

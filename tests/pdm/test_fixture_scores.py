@@ -1,5 +1,5 @@
 """The fixture scenes scored end to end (our metric cache + our scorer) against what upstream NAVSIM
-returned on them (shared/fixtures/navsim-mini/README.md): v2 one-stage EPDMS with EC left out."""
+returned on them (tests/data/navsim-mini/README.md): v2 one-stage EPDMS with EC left out."""
 from __future__ import annotations
 
 import numpy as np
