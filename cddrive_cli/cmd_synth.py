@@ -24,21 +24,22 @@ def synth(
     maps: Optional[int] = typer.Option(None, "--maps", help="Cities the logs are spread over, 1-4 [default 4]."),
     seed: Optional[int] = typer.Option(None, "--seed", help="World seed [default 0]."),
     lidar: Optional[bool] = typer.Option(None, "--lidar/--no-lidar", help="Write LiDAR sweeps [default on]."),
+    cameras: Optional[str] = typer.Option(None, "--cameras", help="Camera images to render: none, front (CAM_L0, CAM_F0, CAM_R0) or all (the 8) [default front]."),
     workers: int = typer.Option(0, "--workers", help="Worker processes (0 = one per core)."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [synth] table (or top level) sets SynthConfig."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing synthetic world under --out."),
 ) -> None:
-    """Generate logs, maps, LiDAR sweeps and synth_train/synth_test splits in NAVSIM's formats."""
+    """Generate logs, maps, LiDAR sweeps, camera images and the splits in NAVSIM's formats."""
     toml = read_toml(config) if config is not None else None
     if toml is not None and "synth" in toml:
         toml = toml["synth"]
     cfg = layer_config(SynthConfig, toml, {"logs": logs, "frames_per_log": frames_per_log, "maps": maps,
-                                            "seed": seed, "lidar": lidar})
+                                            "seed": seed, "lidar": lidar, "cameras": cameras})
     summary = generate_world(cfg, out_root, ExecutorConfig(workers=workers), RichProgress("logs"), overwrite=overwrite)
     c = summary["counts"]
     render_table("synthetic world", ["item", "value"], [
         ["root", summary["root"]], ["maps root", summary["maps_root"]], ["logs", c["logs"]],
-        ["frames", c["frames"]], ["lidar points", c["points"]], ["train / test logs", f"{c['train_logs']} / {c['test_logs']}"],
+        ["frames", c["frames"]], ["lidar points", c["points"]], ["camera images", c["images"]], ["train / test logs", f"{c['train_logs']} / {c['test_logs']}"],
         ["commands L/S/R/U", " / ".join(map(str, c["commands_left_straight_right_unknown"]))],
         ["failed logs", c["failed"]]])
     err.print(summary["note"])

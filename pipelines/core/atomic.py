@@ -13,10 +13,13 @@ from typing import Any, Iterator
 
 
 @contextlib.contextmanager
-def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(target: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to `target`; on success rename it onto `target`.
 
-    On an exception the temporary file is removed and `target` is left as it was.
+    On an exception the temporary file is removed and `target` is left as it was. `fsync=False` skips
+    flushing the data to disk before the rename (the rename stays atomic, so an interrupted process still
+    never leaves a partial file under the target name; only a power loss can): for many small files of
+    an output that is regenerated as a whole, such as sensor blobs.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -25,8 +28,9 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
+        if fsync:
+            with open(tmp_path, "rb+") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -34,9 +38,9 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def write_bytes_atomic(target: str | os.PathLike, data: bytes) -> Path:
-    """Write bytes atomically; returns the target path."""
-    with atomic_path(target) as tmp:
+def write_bytes_atomic(target: str | os.PathLike, data: bytes, *, fsync: bool = True) -> Path:
+    """Write bytes atomically (see `atomic_path` for `fsync`); returns the target path."""
+    with atomic_path(target, fsync=fsync) as tmp:
         tmp.write_bytes(data)
     return Path(target)
 

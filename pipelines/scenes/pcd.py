@@ -51,9 +51,9 @@ def encode_pcd(points: np.ndarray) -> bytes:
     return header.encode("ascii") + rec.tobytes()
 
 
-def write_pcd(path: str | Path, points: np.ndarray) -> Path:
-    """Write a (6, N) cloud as binary PCD, atomically."""
-    return write_bytes_atomic(path, encode_pcd(points))
+def write_pcd(path: str | Path, points: np.ndarray, *, fsync: bool = True) -> Path:
+    """Write a (6, N) cloud as binary PCD, atomically (`fsync`: see `pipelines.core.atomic.atomic_path`)."""
+    return write_bytes_atomic(path, encode_pcd(points), fsync=fsync)
 
 
 def decode_pcd(data: bytes, source: str = "<bytes>") -> np.ndarray:

@@ -6,13 +6,15 @@ readers; shared/spec/navsim-data.md 1.1 and 5.1, nuplan-formats.md 1 and 7):
   ROOT/maps/                                        a NUPLAN_MAPS_ROOT (version JSON + all four cities)
   ROOT/navsim_logs/synth/<log_name>.pkl             OpenScene log pickles (data_split "synth")
   ROOT/sensor_blobs/synth/<log_name>/MergedPointCloud/<token>.pcd   LiDAR sweeps (with --lidar)
+  ROOT/sensor_blobs/synth/<log_name>/CAM_*/<token>.jpg             camera images (--cameras front|all)
   ROOT/splits/train_test_split/synth_{train,test}.yaml (+ scene_filter/...)  split by log (~80/20)
   ROOT/manifest.json                                stage "synth"
 
-Camera entries (all 8 CAM_* keys, data_path strings and calibration) are written into the logs, but no
-image files are: the synthetic world has no renderer. Every log is a pure function of (seed, log index,
-config), so the bytes are the same for any worker count; each file is written atomically and a log's
-pickle is written after its sweeps, so an interrupted run never leaves a half-written file.
+Every frame lists all 8 CAM_* entries (data_path and calibration); images are rendered (`camera.py`) for
+the cameras chosen: none, front (CAM_L0, CAM_F0, CAM_R0; the default) or all 8. Every log is a pure
+function of (seed, log index, config), so the bytes are the same for any worker count; each file is
+written atomically (sensor blobs without an fsync each: a world is regenerated as a whole, never resumed)
+and a log's pickle is written after its sensor blobs, so an interrupted run never leaves a half-written file.
 """
 from __future__ import annotations
 
@@ -35,10 +37,12 @@ from pipelines.scenes.filters import SceneFilter, write_split
 from pipelines.scenes.logs import write_log
 from pipelines.scenes.maps import write_map_root
 from pipelines.scenes.model import MAP_LOCATIONS, Log
+from pipelines.scenes.images import write_jpeg
 from pipelines.scenes.pcd import write_pcd
+from .camera import camera_names
 from .mapwrite import network_layers
 from .roads import NetworkConfig, RoadNetwork, build_network
-from .world import BASE_TIME, WorldConfig, build_frames, simulate_log
+from .world import BASE_TIME, WorldConfig, build_frames, camera_images, simulate_log
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +56,8 @@ class SynthConfig:
 
     logs: number of logs; frames_per_log: 2 Hz frames per log (>= 14 for one NAVSIM scene);
     maps: how many of the four cities the logs are spread over (all four maps are always written);
-    seed: the world seed; lidar: write LiDAR sweeps; test_fraction: share of logs in synth_test.
+    seed: the world seed; lidar: write LiDAR sweeps; cameras: which camera images to render (none,
+    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test.
     """
 
     logs: int = 20
@@ -60,6 +65,7 @@ class SynthConfig:
     maps: int = 4
     seed: int = 0
     lidar: bool = True
+    cameras: str = "front"
     test_fraction: float = 0.2
     network: NetworkConfig = field(default_factory=NetworkConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -74,10 +80,11 @@ class SynthConfig:
             raise ConfigError(f"maps = {self.maps}", expected=f"1..{len(MAP_LOCATIONS)} (the nuPlan cities)")
         if not 0.0 <= self.test_fraction < 1.0:
             raise ConfigError(f"test_fraction = {self.test_fraction}", expected="in [0, 1)")
+        camera_names(self.cameras)
 
     def world_config(self) -> WorldConfig:
         return dataclasses.replace(self.world, frames_per_log=self.frames_per_log, lidar=self.lidar,
-                                   network=self.network)
+                                   cameras=camera_names(self.cameras), network=self.network)
 
 
 def log_name(log_index: int, frames_per_log: int) -> str:
@@ -116,14 +123,18 @@ def generate_log(task: LogTask) -> dict[str, Any]:
     frames, sweeps = build_frames(net, sim, wcfg, log_name=name, log_index=task.log_index, seed=cfg.seed,
                                   vehicle_name=f"synth-{task.log_index % 1000:03d}")
     sensor_root = root / "sensor_blobs" / DATA_SPLIT
-    n_points = 0
+    n_points = n_images = 0
     if cfg.lidar:
         for fr, pts in zip(frames, sweeps):
-            write_pcd(sensor_root / fr.lidar_path, pts)
+            write_pcd(sensor_root / fr.lidar_path, pts, fsync=False)
             n_points += int(pts.shape[1])
+    for path, image in camera_images(net, sim, frames, wcfg):
+        write_jpeg(sensor_root / path, image, wcfg.camera.jpeg_quality, fsync=False)
+        n_images += 1
     write_log(root / "navsim_logs" / DATA_SPLIT / f"{name}.pkl", Log(name=name, frames=tuple(frames)))
     cmd = np.stack([f.driving_command for f in frames]).sum(axis=0)
     return {"log_name": name, "map_location": location, "frames": len(frames), "points": n_points,
+            "images": n_images,
             "commands": cmd.tolist(), "maneuvers": sorted(set(sim.maneuvers) - {""}),
             "distance_m": float(np.sum(np.hypot(*np.diff(sim.ego[:, :2], axis=0).T)))}
 
@@ -209,13 +220,16 @@ def generate_world(config: SynthConfig, root: str | Path, executor: ExecutorConf
         write_failures(root / FAILURES_NAME, failures)
     commands = np.sum([r["commands"] for r in rows], axis=0).tolist() if rows else [0, 0, 0, 0]
     counts = {"logs": len(rows), "frames": int(sum(r["frames"] for r in rows)),
-              "points": int(sum(r["points"] for r in rows)), "train_logs": len(train), "test_logs": len(test),
+              "points": int(sum(r["points"] for r in rows)), "images": int(sum(r["images"] for r in rows)),
+              "train_logs": len(train), "test_logs": len(test),
               "failed": len(failures), "commands_left_straight_right_unknown": commands}
     write_manifest(root, STAGE, config, inputs={}, dims={"data_split": DATA_SPLIT, "frame_interval_s": 0.5,
                                                           "frames_per_log": config.frames_per_log,
-                                                          "lidar": config.lidar, "camera_images": False},
+                                                          "lidar": config.lidar,
+                                                          "camera_images": list(camera_names(config.cameras))},
                    counts=counts)
     return {"root": str(root), "maps_root": str(root / "maps"), "log_dir": str(root / "navsim_logs" / DATA_SPLIT),
             "sensor_dir": str(root / "sensor_blobs" / DATA_SPLIT), "splits_dir": str(splits_dir),
             "counts": counts, "logs": rows, "failures": failures,
-            "note": "camera data_path strings are written for all 8 cameras; image files are not"}
+            "note": f"camera images: {', '.join(camera_names(config.cameras)) or 'none'} "
+                    "(every frame lists all 8 camera entries)"}

@@ -15,11 +15,13 @@ import datetime as _dt
 import hashlib
 import math
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
 from pipelines.core.geometry import global_to_local, quaternion_from_yaw, wrap_angle
 from pipelines.scenes.model import CAMERA_NAMES, Annotations, Camera, Frame
+from .camera import FRONT_CAMERAS, INTRINSICS, CameraConfig, camera_extrinsics, render_frame, scene_geometry
 from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
@@ -60,9 +62,12 @@ class WorldConfig:
     command_lookahead_m: float = 20.0
     command_lateral_m: float = 2.0
     lidar: bool = True
+    #: cameras whose images are rendered (names of camera.CAMERA_RIG; every frame lists all 8 either way)
+    cameras: tuple[str, ...] = FRONT_CAMERAS
     network: NetworkConfig = field(default_factory=NetworkConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     lidar_config: LidarConfig = field(default_factory=LidarConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
 
 
 def token_hex(*parts) -> str:
@@ -464,24 +469,32 @@ def driving_commands(sim: SimResult, cfg: WorldConfig) -> np.ndarray:
     return out
 
 
-#: camera name -> (yaw of the optical axis in the ego frame, translation (x, y, z) m)
-_CAMERA_RIG = {"CAM_F0": (0.0, (1.9, 0.0, 1.6)), "CAM_L0": (np.deg2rad(55), (1.7, 0.5, 1.6)),
-               "CAM_L1": (np.deg2rad(110), (0.9, 0.9, 1.6)), "CAM_L2": (np.deg2rad(150), (-0.2, 0.7, 1.6)),
-               "CAM_R0": (np.deg2rad(-55), (1.7, -0.5, 1.6)), "CAM_R1": (np.deg2rad(-110), (0.9, -0.9, 1.6)),
-               "CAM_R2": (np.deg2rad(-150), (-0.2, -0.7, 1.6)), "CAM_B0": (np.pi, (-1.0, 0.0, 1.6))}
-_INTRINSICS = np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]])
-_DISTORTION = np.array([-0.356, 0.172, -0.00097, -0.00043, -0.045])
-
-
 def _camera(log_name: str, name: str, token: str) -> Camera:
-    yaw, trans = _CAMERA_RIG[name]
-    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
-    down = np.array([0.0, 0.0, -1.0])
-    rot = np.stack([right, down, fwd], axis=1)  # camera axes (x right, y down, z forward) in the ego frame
+    """The `cams[name]` entry of a frame: the image path (relative to sensor_blobs/<split>/) and the rig's
+    calibration; the images are rendered with the pinhole model, so the distortion is zero."""
+    rot, trans = camera_extrinsics(name)
     return Camera(data_path=f"{log_name}/{name}/{token}.jpg", sensor2lidar_rotation=rot,
-                  sensor2lidar_translation=np.asarray(trans, dtype=np.float64), intrinsics=_INTRINSICS.copy(),
-                  distortion=_DISTORTION.copy())
+                  sensor2lidar_translation=trans, intrinsics=INTRINSICS.copy(), distortion=np.zeros(5))
+
+
+def frame_time_s(sim: SimResult, cfg: WorldConfig, f: int) -> float:
+    """Simulation time (s) of frame f: the time its lights, objects and ego state were recorded at."""
+    return (round(cfg.warmup_s / cfg.sim_dt_s) + int(sim.frame_steps[f])) * cfg.sim_dt_s
+
+
+def camera_images(net: RoadNetwork, sim: SimResult, frames: list[Frame], cfg: WorldConfig
+                  ) -> Iterator[tuple[str, object]]:
+    """(data_path, PIL image) of every camera in `cfg.cameras` of every frame, one at a time (see
+    `camera.render_frame`); data_path is the frame's `cams[...]` path, relative to sensor_blobs/<split>/."""
+    if not cfg.cameras:
+        return
+    scene = scene_geometry(net, cfg.camera)
+    for f, fr in enumerate(frames):
+        st = int(sim.frame_steps[f])
+        images = render_frame(scene, sim.ego[st, :3], sim.frames_objects[f], frame_time_s(sim, cfg, f),
+                              cfg.cameras, cfg.camera)
+        for name, image in images.items():
+            yield fr.cameras[name].data_path, image
 
 
 def build_frames(net: RoadNetwork, sim: SimResult, cfg: WorldConfig, *, log_name: str, log_index: int,

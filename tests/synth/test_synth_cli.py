@@ -13,7 +13,7 @@ def test_synth_cli_writes_layout(tmp_path):
     toml = tmp_path / "s.toml"
     toml.write_text("[synth]\nseed = 4\n[synth.network]\ngrid_nodes_x = 3\ngrid_nodes_y = 2\n")
     args = ["synth", "--out", str(root), "--logs", "2", "--frames-per-log", "14", "--maps", "1", "--no-lidar",
-            "--workers", "1", "--config", str(toml)]
+            "--cameras", "none", "--workers", "1", "--config", str(toml)]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     manifest = json.loads((root / "manifest.json").read_text())
@@ -26,3 +26,5 @@ def test_synth_cli_writes_layout(tmp_path):
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "--overwrite" in again.output
     assert CliRunner().invoke(app, args + ["--overwrite"]).exit_code == 0
+    bad = CliRunner().invoke(app, args + ["--overwrite", "--cameras", "side"])
+    assert bad.exit_code == 2 and "none, front, all" in bad.output

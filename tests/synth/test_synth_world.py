@@ -16,7 +16,9 @@ from pipelines.scenes.filters import resolve_split, scene_windows
 from pipelines.scenes.logs import list_logs, read_log
 from pipelines.scenes.maps import load_map
 from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
+from pipelines.scenes.images import read_jpeg
 from pipelines.scenes.pcd import read_pcd
+from pipelines.synth.camera import FRONT_CAMERAS
 from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
@@ -73,6 +75,11 @@ def test_frames_have_every_key(world):
         assert f.roadblock_ids == log.frames[0].roadblock_ids and len(f.roadblock_ids) >= 1
         assert set(f.annotations.names) <= set(KNOWN_NAMES)
         assert (world / "sensor_blobs" / "synth" / f.lidar_path).is_file()
+        for name, c in f.cameras.items():  # default --cameras front: CAM_L0, CAM_F0, CAM_R0 are rendered
+            assert (world / "sensor_blobs" / "synth" / c.data_path).is_file() == (name in FRONT_CAMERAS)
+            assert c.data_path == f"{log.name}/{name}/{f.token}.jpg" and not c.distortion.any()
+    image = read_jpeg(world / "sensor_blobs" / "synth" / log.frames[0].cameras["CAM_F0"].data_path)
+    assert image.shape == (1080, 1920, 3) and image.dtype == np.uint8
 
 
 def test_determinism_independent_of_workers(world, tmp_path):
