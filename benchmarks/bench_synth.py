@@ -1,8 +1,12 @@
-"""Benchmark: `cddrive synth` throughput (default 200 logs x 40 frames with LiDAR, 2 workers; target < 3 min).
+"""Benchmark: `cddrive synth` throughput, with and without camera images (default: the demo's world,
+48 logs x 40 frames with LiDAR, 2 workers).
 
-Baseline measured in the same run: the LiDAR ray caster against a naive per-ray Python caster (same
-geometry, same sweeps, noise off), so the vectorised caster's gain is shown next to the whole-stage figure.
-Usage: python benchmarks/bench_synth.py [--logs 200] [--frames 40] [--workers 2] [--out DIR]
+Measured in the same run: the world without camera images and without the challenging splits (what synth
+wrote before images existed), with the front cameras (CAM_L0, CAM_F0, CAM_R0: the default), and with the
+challenging splits selected too; the renderer's cost per image (render and JPEG encode, CPU time in one
+process); and the LiDAR ray caster against a naive per-ray Python caster (same geometry, same sweeps,
+noise off).
+Usage: python benchmarks/bench_synth.py [--logs 48] [--frames 40] [--workers 2] [--out DIR]
 """
 from __future__ import annotations
 
@@ -110,28 +114,65 @@ def lidar_baseline(n_sweeps: int = 2) -> tuple[float, float, int, int]:
     return t_vec, t_naive, int(np.sum(vec)), int(np.sum(naive))
 
 
+def camera_cost(n_frames: int = 20) -> tuple[float, float, int]:
+    """(render ms, JPEG encode ms) per image, CPU time, over the front cameras of n_frames frames of one log."""
+    from pipelines.scenes.images import encode_jpeg
+    from pipelines.synth.camera import FRONT_CAMERAS, render_frame, scene_geometry
+    from pipelines.synth.world import frame_time_s
+
+    cfg = SynthConfig()
+    net = network_for("us-nv-las-vegas-strip", cfg.seed, cfg.network)
+    wcfg = dataclasses.replace(cfg.world_config(), frames_per_log=n_frames, lidar=False)
+    sim = simulate_log(net, wcfg, np.random.default_rng([0, 0]))
+    scene = scene_geometry(net, wcfg.camera)
+    render_frame(scene, sim.ego[sim.frame_steps[0], :3], sim.frames_objects[0], 0.0, FRONT_CAMERAS)  # warm
+    t_render = t_encode = 0.0
+    n = 0
+    for f, st in enumerate(sim.frame_steps):
+        t = time.process_time()
+        images = render_frame(scene, sim.ego[st, :3], sim.frames_objects[f], frame_time_s(sim, wcfg, f),
+                              FRONT_CAMERAS, wcfg.camera)
+        t_render += time.process_time() - t
+        t = time.process_time()
+        for image in images.values():
+            encode_jpeg(image, wcfg.camera.jpeg_quality)
+        t_encode += time.process_time() - t
+        n += len(images)
+    return 1e3 * t_render / n, 1e3 * t_encode / n, n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--logs", type=int, default=200)
+    ap.add_argument("--logs", type=int, default=48)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    out = args.out or Path(tempfile.mkdtemp(prefix="bench_synth_")) / "root"
-    cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames)
-    t0 = time.perf_counter()
-    summary = generate_world(cfg, out, ExecutorConfig(workers=args.workers), overwrite=True)
-    wall = time.perf_counter() - t0
-    c = summary["counts"]
-    size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
-    print(f"synth: {c['logs']} logs x {args.frames} frames, lidar on, {args.workers} workers: {wall:.1f} s "
-          f"({c['logs'] / wall:.2f} logs/s, {c['frames'] / wall:.1f} frames/s, {c['points'] / c['frames']:.0f} "
-          f"points/sweep, {size_mb:.0f} MB written); target < 180 s for 200 x 40 on 2 cores")
+    base = args.out or Path(tempfile.mkdtemp(prefix="bench_synth_"))
+    walls = {}
+    for label, cameras, nav in (("no images, no nav splits (before)", "none", False),
+                                ("front cameras", "front", False),
+                                ("front cameras + nav splits (default)", "front", True)):
+        out = base / f"{cameras}_{int(nav)}"
+        cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav)
+        t0 = time.perf_counter()
+        summary = generate_world(cfg, out, ExecutorConfig(workers=args.workers), overwrite=True)
+        walls[label] = time.perf_counter() - t0
+        c = summary["counts"]
+        size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
+        ratio = walls[label] / walls["no images, no nav splits (before)"]
+        print(f"synth {label}: {c['logs']} logs x {args.frames} frames, lidar on, {args.workers} workers: "
+              f"{walls[label]:.1f} s ({ratio:.2f}x the first), {c['images']} images, {size_mb:.0f} MB written")
+        if args.out is None:
+            shutil.rmtree(out, ignore_errors=True)
+    render_ms, encode_ms, n = camera_cost()
+    print(f"camera image: render {render_ms:.1f} ms + JPEG {encode_ms:.1f} ms = {render_ms + encode_ms:.1f} ms CPU "
+          f"per 1920 x 1080 image ({n} images, one process); goal: the demo world with images < 2x without")
     t_vec, t_naive, n_vec, n_naive = lidar_baseline()
     print(f"lidar caster: vectorised {t_vec * 1e3:.1f} ms/sweep vs naive per-ray Python {t_naive * 1e3:.0f} ms/sweep "
           f"({t_naive / t_vec:.0f}x; points {n_vec} vs {n_naive})")
     if args.out is None:
-        shutil.rmtree(out.parent, ignore_errors=True)
+        shutil.rmtree(base, ignore_errors=True)
 
 
 if __name__ == "__main__":

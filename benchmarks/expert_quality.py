@@ -1,13 +1,15 @@
 """Measurement: how well the synthetic world's expert ego scores on NAVSIM's metrics (v1 PDMS, v2 EPDMS).
 
-Generates a small world (`cddrive synth`, no LiDAR), extracts the expert trajectories (`cddrive extract`),
-builds the metric caches through `cddrive score` (v1 and v2), then re-scores every scene with the human
-penalty filter OFF (the expert is the human here, so the filter would hide its failures) and, for v2, the
-two-frame extended comfort chained over consecutive frames of each log (the simulated plan of the frame
-0.5 s earlier). Prints the mean sub-scores per benchmark and the failing frames per sub-score. This is a
-measurement, not a test. Real human driving on navtest scores about 0.95 PDMS (v1).
+Per seed: generates a small world (`cddrive synth`, no LiDAR, no cameras), extracts the expert
+trajectories (`cddrive extract`), builds the metric caches through `cddrive score` (v1 and v2), then
+re-scores every scene with the human penalty filter OFF (the expert is the human here, so the filter
+would hide its failures) and, for v2, the two-frame extended comfort chained over consecutive frames of
+each log (the simulated plan of the frame 0.5 s earlier). Prints the mean sub-scores per seed and over all
+seeds pooled (every scene counts once), the failing frames per sub-score, and writes the table as
+expert_quality.md / .json under --out. This is a measurement, not a test. Real human driving on navtest
+scores about 0.95 PDMS (v1): NC 1.0, DAC 1.0, EP 0.875, TTC 1.0, C 0.999.
 
-Usage: python benchmarks/expert_quality.py [--logs 12] [--frames 40] [--seed 0] [--workers 2] [--out DIR]
+Usage: python benchmarks/expert_quality.py [--logs 24] [--frames 40] [--seeds 3 4 5] [--workers 2] [--out DIR]
 """
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ def build(d: Path, logs: int, frames: int, seed: int, workers: int) -> None:
     """World, expert trajectories and the v1/v2 metric caches under `d`."""
     root = d / "root"
     _run(["synth", "--out", str(root), "--logs", str(logs), "--frames-per-log", str(frames), "--no-lidar",
-          "--seed", str(seed), "--workers", str(workers)])
+          "--cameras", "none", "--no-nav-splits", "--seed", str(seed), "--workers", str(workers)])
     _run(["extract", "--split", "synth_train", "--data-root", str(root), "--out", str(d / "x.parquet"),
           "--workers", str(workers)])
     t = pq.read_table(d / "x.parquet")
@@ -92,33 +94,74 @@ def score_filter_off(d: Path) -> dict[str, dict]:
     return out
 
 
+#: the columns of the table, per benchmark (NAVSIM's result names)
+COLUMNS = {"v1": ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
+                  "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"),
+           "v2": ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+                  "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+                  "history_comfort", "two_frame_extended_comfort", "score")}
+SHORT = {"no_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "driving_direction_compliance": "DDC",
+         "traffic_light_compliance": "TLC", "ego_progress": "EP", "time_to_collision_within_bound": "TTC",
+         "lane_keeping": "LK", "history_comfort": "HC", "two_frame_extended_comfort": "EC", "comfort": "C",
+         "score": "score"}
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    vals = [r[key] for r in rows if key in r and r[key] == r[key]]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def table(per_seed: dict[int, dict]) -> str:
+    """Markdown table: one row per (benchmark, seed) and a pooled row per benchmark."""
+    lines = []
+    for b in ("v1", "v2"):
+        cols = COLUMNS[b]
+        name = "PDMS" if b == "v1" else "EPDMS"
+        lines += [f"| {b} | seed | scenes | " + " | ".join(SHORT[c] if c != "score" else name for c in cols) + " |",
+                  "|---" * (len(cols) + 3) + "|"]
+        pooled: list[dict] = []
+        for seed, res in per_seed.items():
+            rows = res[b]["rows"]
+            pooled += rows
+            lines.append(f"| {b} | {seed} | {len(rows)} | " + " | ".join(f"{_mean(rows, c):.3f}" for c in cols) + " |")
+        lines.append(f"| {b} | all | {len(pooled)} | " + " | ".join(f"**{_mean(pooled, c):.3f}**" for c in cols) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--logs", type=int, default=12)
+    ap.add_argument("--logs", type=int, default=24)
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[3])
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=None, help="keep the world and caches here")
+    ap.add_argument("--out", type=Path, default=None, help="keep the worlds and caches here")
     a = ap.parse_args()
-    d = a.out or Path(tempfile.mkdtemp(prefix="expert_quality_"))
-    d.mkdir(parents=True, exist_ok=True)
-    build(d, a.logs, a.frames, a.seed, a.workers)
-    res = score_filter_off(d)
-    (d / "expert_quality.json").write_text(json.dumps(res))
-    for b in ("v1", "v2"):
-        m = res[b]["means"]
-        print(f"{b} ({len(res[b]['rows'])} scenes, human filter off): "
-              + "  ".join(f"{k} {v:.4f}" for k, v in sorted(m.items())))
-    rows = res["v2"]["rows"]
-    t0: dict[str, int] = {}
-    for r in rows:
-        t0[r["log"]] = min(t0.get(r["log"], r["ts"]), r["ts"])
-    for k in sorted(set(rows[0]) - {"token", "log", "ts", "score", "progress_m", "ego_progress",
-                                     "multiplicative_metrics_prod"} if rows else ()):
-        bad = [(r["log"].split("_")[-3], (r["ts"] - t0[r["log"]]) // 500_000 + 3) for r in rows
-               if r.get(k) == r.get(k) and r.get(k, 1.0) < 1.0]
-        print(f"  failing {k}: {len(bad)} {bad[:12]}")
-    print(f"world and scores in {d}")
+    base = a.out or Path(tempfile.mkdtemp(prefix="expert_quality_"))
+    base.mkdir(parents=True, exist_ok=True)
+    per_seed = {}
+    for seed in a.seeds:
+        d = base / f"seed{seed}"
+        d.mkdir(parents=True, exist_ok=True)
+        build(d, a.logs, a.frames, seed, a.workers)
+        res = score_filter_off(d)
+        (d / "expert_quality.json").write_text(json.dumps(res))
+        per_seed[seed] = res
+        rows = res["v2"]["rows"]
+        t0: dict[str, int] = {}
+        for r in rows:
+            t0[r["log"]] = min(t0.get(r["log"], r["ts"]), r["ts"])
+        print(f"seed {seed}: failing frames per sub-score (v2; log, current frame index)")
+        for k in sorted(set(rows[0]) - {"token", "log", "ts", "score", "progress_m", "ego_progress",
+                                         "multiplicative_metrics_prod"} if rows else ()):
+            bad = [(r["log"].split("_")[-3], (r["ts"] - t0[r["log"]]) // 500_000 + 3) for r in rows
+                   if r.get(k) == r.get(k) and r.get(k, 1.0) < 1.0]
+            print(f"  {k}: {len(bad)} {bad[:12]}")
+    md = table(per_seed)
+    print(f"expert, human filter off, {a.logs} logs x {a.frames} frames per seed\n\n{md}")
+    (base / "expert_quality.md").write_text(md + "\n")
+    (base / "expert_quality.json").write_text(json.dumps({str(s): {b: r[b]["means"] for b in r} for s, r in per_seed.items()}))
+    print(f"worlds and scores in {base}")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ def synth(
     seed: Optional[int] = typer.Option(None, "--seed", help="World seed [default 0]."),
     lidar: Optional[bool] = typer.Option(None, "--lidar/--no-lidar", help="Write LiDAR sweeps [default on]."),
     cameras: Optional[str] = typer.Option(None, "--cameras", help="Camera images to render: none, front (CAM_L0, CAM_F0, CAM_R0) or all (the 8) [default front]."),
+    nav_splits: Optional[bool] = typer.Option(None, "--nav-splits/--no-nav-splits", help="Also select synth_navtrain / synth_navtest as NAVSIM selected navtrain / navtest (v1 PDMS of every window) [default on]."),
     workers: int = typer.Option(0, "--workers", help="Worker processes (0 = one per core)."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [synth] table (or top level) sets SynthConfig."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing synthetic world under --out."),
@@ -34,16 +35,25 @@ def synth(
     if toml is not None and "synth" in toml:
         toml = toml["synth"]
     cfg = layer_config(SynthConfig, toml, {"logs": logs, "frames_per_log": frames_per_log, "maps": maps,
-                                            "seed": seed, "lidar": lidar, "cameras": cameras})
+                                            "seed": seed, "lidar": lidar, "cameras": cameras,
+                                            "nav_splits": nav_splits})
     summary = generate_world(cfg, out_root, ExecutorConfig(workers=workers), RichProgress("logs"), overwrite=overwrite)
     c = summary["counts"]
     render_table("synthetic world", ["item", "value"], [
         ["root", summary["root"]], ["maps root", summary["maps_root"]], ["logs", c["logs"]],
         ["frames", c["frames"]], ["lidar points", c["points"]], ["camera images", c["images"]], ["train / test logs", f"{c['train_logs']} / {c['test_logs']}"],
+        ["scenes (4 + 10 frames, every frame)", c["scenes"]],
+        ["synth_navtrain / synth_navtest scenes",
+         f"{c['synth_navtrain_scenes']} / {c['synth_navtest_scenes']}" if "synth_navtrain_scenes" in c else "not selected"],
         ["commands L/S/R/U", " / ".join(map(str, c["commands_left_straight_right_unknown"]))],
         ["failed logs", c["failed"]]])
+    root = Path(summary["root"])
+    shares = c["situation_shares"]
+    render_table("behaviour mix (share of scenes; a scene can be in several)", ["situation", "scenes", "share"],
+                 [[s, round(v * c["scenes"]), f"{100 * v:.1f} %"] for s, v in shares.items()])
+    out.print(f"behaviour mix written to {root / 'situations.csv'} (per scene: {root / 'scene_situations.parquet'})")
     err.print(summary["note"])
-    print_failures(summary["failures"], Path(summary["root"]) / "failures.parquet")
+    print_failures(summary["failures"], root / "failures.parquet")
     if summary["failures"]:
         raise typer.Exit(code=1)
     out.print(f"export OPENSCENE_DATA_ROOT={summary['root']} NUPLAN_MAPS_ROOT={summary['maps_root']}")

@@ -1,8 +1,8 @@
 """Camera images of the synthetic world: a vectorised polygon renderer with NAVSIM's pinhole camera model.
 
 What it computes: for each camera of the rig (the 8 nuPlan cameras, 1920 x 1080 RGB) the image of one
-frame: sky and terrain (one background per camera), sidewalks, carparks, the paved road with its
-shoulders, the lanes and intersections (the drivable surface, darker), lane markings (white dashed lines
+frame: sky and terrain (one background per camera), sidewalks, carparks, the paved shoulders (lighter),
+the lanes and intersections (darker), lane markings (white dashed lines
 between lanes of one direction, a yellow centre line -- dashed on two-lane roads, double solid on wider
 ones --, white edge lines, white stop lines at signalised junctions, zebra crosswalks), the frame's objects
 as shaded boxes in class colours (a vehicle's front face lighter), and a signal head hung above every lane
@@ -235,10 +235,10 @@ def _build_scene(net: RoadNetwork, cfg: CameraConfig) -> SceneGeometry:
     for f in sorted(net.carparks):
         add(_rings(net.carparks[f][0]), CARPARK)
     shoulder = net.config.shoulder_width_m
-    for rb in rbs:  # the lanes, and the shoulder strip beside the rightmost one, paved to the kerb
+    for rb in rbs:  # the shoulder strip beside the rightmost lane (paved to the kerb), then the lanes
         last = net.lanes[rb.lane_fids[-1]]
         add([_band(last.xy, last.heading, -0.5 * last.width_m + 0.01, -0.5 * last.width_m - shoulder)], SHOULDER)
-        add(_rings(rb.polygon), LANE)
+        add(_rings(shapely.union_all([net.lanes[f].polygon() for f in rb.lane_fids])), LANE)
     for f in sorted(net.intersections):
         add(_rings(net.intersections[f].polygon), LANE)
     hw = 0.5 * cfg.line_width_m

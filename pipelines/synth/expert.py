@@ -19,7 +19,8 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, IDMParams, LanePath, Occupancy,
-                      exit_blocked, must_yield, idm_accel, time_to_cover, draw_wander, wander_at)
+                      crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader, must_yield,
+                      time_to_cover, wander_at)
 
 
 @dataclass(frozen=True)
@@ -33,20 +34,28 @@ class ExpertConfig:
     emergency_jerk_mps3: float = 5.0
     #: curve speeds (and the speed at which a junction is crossed): a gentle 1.25 m/s^2, as drivers take
     #: corners; NAVSIM's LQR re-simulation of the 0.5 s poses (from zero steering) then stays in the lane
-    max_lateral_accel_mps2: float = 1.25
+    max_lateral_accel_mps2: float = 2.0
     max_steer_rad: float = 0.6
     max_steer_rate_radps: float = 0.35
     lookahead_min_m: float = 5.0
     lookahead_gain_s: float = 0.7
     stop_margin_m: float = 1.0
-    clear_margin_s: float = 1.0
+    #: a lit junction is entered only if the ego clears its connector (accelerating at clear_accel_mps2 up
+    #: to the connector's curve speed) clear_margin_s before the light turns red: NAVSIM's TLC fails a
+    #: trajectory that overlaps a red connector at any step
+    clear_margin_s: float = 0.3
+    clear_accel_mps2: float = 1.5
     plan_horizon_m: float = 160.0
-    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
+    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
     stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
-    static_extra_gap_m: float = 5.0
+    static_extra_gap_m: float = 2.5
     soft_stop_s: float = 0.8
     pass_clearance_m: float = 0.7
+    #: passing an obstacle within the own lane (the ego's centre stays in it, so NAVSIM's driving-direction
+    #: check holds) is allowed with this smaller clearance
+    pass_in_lane_clearance_m: float = 0.45
+    lane_change_time_s: float = 4.0
     #: smooth lateral wander about the reference (sum of two sinusoids in distance travelled): drivers do
     #: not ride the centreline to the millimetre; amplitudes (m) and wavelengths (m) are drawn per log
     wander_amplitude_m: tuple[float, float] = (0.06, 0.12)
@@ -77,11 +86,12 @@ class Ego:
         self.ramps: list[tuple[float, float, float]] = []
         self.committed: set[int] = set()
         self.go_lit: set[int] = set()
-        self.maneuver = ""            # "", "lane_change", "overtake"
+        self.maneuver = ""            # "", "lane_change", "overtake" (through the oncoming lane), "nudge"
         self.maneuver_end_s = 0.0
         self.lane_fid = start_fid
         self.ref_heading = h
         self.odo = 0.0
+        self.why = "free"             # what limits the speed this step (see `step`)
         self.wander = draw_wander(rng, cfg.wander_amplitude_m, cfg.wander_wavelength_m)
 
     # ------------------------------------------------------------------ planning
@@ -207,7 +217,8 @@ class Ego:
 
     # ------------------------------------------------------------------ one step
     def step(self, t: float, dt: float, objs: dict[str, np.ndarray], occ: Occupancy,
-             junction_busy: dict[int, set[int]], crosswalk_busy: set[int], decide: bool) -> None:
+             junction_busy: dict[int, set[int]], crosswalk_busy: dict[int, list[tuple[float, float]]],
+             decide: bool) -> None:
         cfg, net, p = self.cfg, self.net, self.path
         # --- where am I
         self.s, _ = p.project(np.array([self.x, self.y]), self.s)
@@ -229,10 +240,26 @@ class Ego:
         v0 = float(p.speed[min(int(np.searchsorted(p.s, self.s)), len(p.s) - 1)])
         # static obstacles: stop well back, so that there is room to steer around them
         acc = float(idm_accel(self.v, v0, gap - (cfg.static_extra_gap_m if lead_static else 0.0), v_lead, cfg.idm))
-        stop_gap = self._stop_gap(t, k, junction_busy, crosswalk_busy, occ)
+        lead_name = str(objs["name"][lead_i]) if lead_i >= 0 else ""
+        # the leader along the lane graph: vehicles ahead on the planned lanes and on connectors merging
+        # into the same lane (aligned at the merge point), which the corridor sees late or not at all
+        lgap, lv = lane_leader(net, p, self.s + 0.5 * (EGO_FRONT_M - EGO_REAR_M), EGO_FRONT_M + EGO_REAR_M, -1, occ)
+        if lgap < np.inf:
+            a_lane = float(idm_accel(self.v, v0, lgap, lv, cfg.idm))
+            if a_lane < acc:
+                acc, lead_name, gap = a_lane, "vehicle", min(gap, lgap)
+        why = "free"
+        if lead_name and acc < 0.5 * cfg.idm.max_accel_mps2 * (1.0 - (self.v / max(v0, 0.1)) ** 4):
+            why = "lead_" + lead_name
+        stop_gap, stop_why = self._stop_gap(t, k, junction_busy, crosswalk_busy, occ)
         if stop_gap < np.inf:
-            acc = min(acc, float(idm_accel(self.v, v0, stop_gap, 0.0, cfg.stop_idm)))
-        acc = min(acc, self._curve_accel())
+            a_stop = float(idm_accel(self.v, v0, stop_gap, 0.0, cfg.stop_idm))
+            if a_stop < acc:
+                acc, why = a_stop, stop_why
+        a_curve = self._curve_accel()
+        if a_curve < acc:
+            acc, why = a_curve, "curve"
+        self.why = why
         emergency = gap < cfg.idm.min_gap_m + 0.6 * self.v or stop_gap < 0.4 * self.v
         lo = -(cfg.emergency_decel_mps2 if emergency else cfg.max_decel_mps2)
         acc = float(np.clip(acc, lo, cfg.max_accel_mps2))
@@ -283,9 +310,13 @@ class Ego:
             a = min(a, (v_here - self.v) / 1.0)
         return a if a < 0 else np.inf
 
-    def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]], crosswalk_busy: set[int],
-                  occ: Occupancy) -> float:
-        """Bumper gap to the nearest stop point ahead (red light, busy junction, busy crosswalk), inf if none."""
+    def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
+                  crosswalk_busy: dict[int, list[tuple[float, float]]],
+                  occ: Occupancy) -> tuple[float, str]:
+        """Bumper gap to the nearest stop point ahead (inf if none) and why the ego stops there: "red"
+        (red light), "amber" (green or amber that turns red before the ego could clear the junction),
+        "junction_busy" (cross traffic inside), "yield" (a permissive left turn yields to oncoming
+        traffic), "exit_blocked" (no room after the junction) or "crosswalk" (people on it)."""
         net, p, cfg = self.net, self.path, self.cfg
         front = self.s + EGO_FRONT_M
         for k in range(k0, len(p.fids)):
@@ -295,8 +326,8 @@ class Ego:
             ln = net.lanes[p.fids[k]]
             for c0, c1, cw in ln.crosswalks:
                 stop = start + c0 - cfg.stop_margin_m
-                if cw in crosswalk_busy and stop > front - 0.5:
-                    return stop - front
+                if stop > front - 0.5 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy):
+                    return stop - front, "crosswalk"
             if ln.kind != "connector" or ln.fid in self.committed:
                 continue
             stop = start - cfg.stop_margin_m
@@ -306,16 +337,17 @@ class Ego:
             box_full = exit_blocked(net, ln.fid, EGO_FRONT_M + EGO_REAR_M, occ, -1)
             if not ln.lit:
                 if box_full:
-                    return stop - front
+                    return stop - front, "exit_blocked"
                 self.committed.add(ln.fid)
                 continue
-            busy = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase}) or box_full \
-                or (ln.turn == "left" and must_yield(net, ln.fid, occ, -1))
+            cross = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase})
+            yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1)
+            busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
             v_lim = float(min(ln.speed_limit_mps,
                               np.sqrt(cfg.max_lateral_accel_mps2 / max(np.abs(ln.curvature).max(), 1e-4))))
-            t_clear = time_to_cover(clear, self.v, 1.2, max(v_lim, 3.0)) + cfg.clear_margin_s
+            t_clear = time_to_cover(clear, self.v, cfg.clear_accel_mps2, max(v_lim, 3.0)) + cfg.clear_margin_s
             gap = stop - front
             need = self.v ** 2 / (2.0 * max(gap, 0.1))
             if not red and not busy and t_red > t_clear:
@@ -324,8 +356,10 @@ class Ego:
             if ln.fid in self.go_lit and not red and need > cfg.max_decel_mps2:
                 continue  # decided to go and too close to stop comfortably: keep going
             self.go_lit.discard(ln.fid)
-            return gap
-        return np.inf
+            why = "red" if red else ("junction_busy" if cross else "exit_blocked" if box_full
+                                     else "yield" if yield_left else "amber")
+            return gap, why
+        return np.inf, ""
 
     # ------------------------------------------------------------------ lane changes and overtaking
     def _maybe_change_lane(self, lane_fid, s_in, k, gap, lead_i, lead_static, objs, occ) -> None:
@@ -335,7 +369,9 @@ class Ego:
         if lane.kind != "lane" or (self.v < 2.0 and not blocked):
             return
         remaining = lane.length - s_in
-        l_lc = float(np.clip(3.2 * self.v, 20.0 if not blocked else 12.0, 45.0))
+        # about 4 s for the change (a peak lateral acceleration near 1 m/s^2 for 3.5 m): NAVSIM re-simulates
+        # the logged poses with an LQR that starts from zero steering, and quicker changes overshoot
+        l_lc = float(np.clip(cfg.lane_change_time_s * self.v, 30.0 if not blocked else 16.0, 70.0))
         target = None
         want = self.desired_out.get(lane.group_fid)
         if blocked:
@@ -428,12 +464,16 @@ class Ego:
         lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
         if s_obs1 + 30.0 > lane_start + lane.length:
             return
+        # the shift out takes about lane_change_time_s at the current speed (at least 9 m): when it does not
+        # fit before the obstacle, keep slowing down behind it and decide again
         up1 = s_obs0 - 1.5 if gap < 12.0 else s_obs0 - 5.0
-        up0 = max(self.s + 1.0, s_obs0 - 28.0)
-        up0 = min(up0, up1 - 9.0)
-        dn0, dn1 = s_obs1 + 9.0, s_obs1 + 29.0
-        if up0 < self.s - 1.0:
+        available = up1 - (self.s + 1.0)
+        required = max(9.0, self.cfg.lane_change_time_s * self.v)
+        if available < required:
             return
+        up0 = up1 - min(available, max(required, 28.0))
+        dn0 = s_obs1 + 9.0
+        dn1 = dn0 + float(np.clip(self.cfg.lane_change_time_s * max(self.v, 6.0), 20.0, 45.0))
         s_lane0 = lane_start
         if any(c0 - 5.0 < dn1 - s_lane0 and c1 + 5.0 > up0 - s_lane0 for c0, c1, _ in lane.crosswalks):
             return  # never stop in the oncoming lane for people crossing: no overtaking over a crosswalk
@@ -455,16 +495,26 @@ class Ego:
         # shift only as far as the obstacle needs (its left edge + ego half width + clearance), at most
         # to the oncoming lane's centre: a car pulled over onto the shoulder is passed within the own lane
         # (every static object within 12 m of the blocking one: a work zone is several cones and a barrier)
+        # (only things on the ego's side of the road: cars parked across the road are not in the way)
         near = np.nonzero(objs["static"] & (np.hypot(*(objs["xy"] - objs["xy"][lead_i]).T) < 12.0))[0]
         left_edge = -np.inf
         h_obs = self.path.pose_at(s_obs0)[2]
         for i in near:
             _, d_i = self.path.project(objs["xy"][i], s_obs0, window_m=20.0)
+            if d_i > 0.5 * lane.width_m + 0.5 and i != lead_i:
+                continue
             rel = float(objs["yaw"][i]) - h_obs
             sz = objs["size"][i]
             left_edge = max(left_edge, d_i + 0.5 * (abs(sz[0] * np.sin(rel)) + abs(sz[1] * np.cos(rel))))
         w_full = 0.5 * (lane.width_m + onc.width_m)
-        w = float(np.clip(left_edge + 0.5 * EGO_WIDTH_M + self.cfg.pass_clearance_m, 1.0, w_full))
+        # the largest shift that keeps the ego's centre (1.46 m ahead of the rear axle, so off the reference
+        # while the heading turns) in its lane, with room for the wander and NAVSIM's re-simulation
+        w_in = 0.5 * lane.width_m - 0.45
+        need = left_edge + 0.5 * EGO_WIDTH_M
+        w = need + self.cfg.pass_clearance_m
+        if w > w_in and need + self.cfg.pass_in_lane_clearance_m <= w_in:
+            w = w_in
+        w = float(np.clip(w, 0.6, w_full - 0.35))  # the far side stays inside the oncoming lane
         self.ramps = [(up0, up1, w), (dn0, dn1, -w)]
         self.offset_base = 0.0
-        self.maneuver = "overtake"
+        self.maneuver = "overtake" if w > w_in else "nudge"

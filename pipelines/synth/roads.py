@@ -7,7 +7,7 @@ together, left turns permissive: they yield to oncoming traffic; green, amber, a
 independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
-direction of one road, lanes are ordered left (index 0, next to the median) to right, a lane connector
+direction of one road (its polygon covers the lanes and the paved shoulder up to the kerb), lanes are ordered left (index 0, next to the median) to right, a lane connector
 joins the end of one lane (its exit lane) to the start of another (its entry lane), baselines run in
 the driving direction, and every fid is unique across all layers of a map.
 
@@ -46,7 +46,9 @@ class NetworkConfig:
     block_length_m: float = 160.0
     jitter_m: float = 10.0
     curved_road_probability: float = 0.4
-    max_bend_deg: float = 22.0
+    #: how far a curved road leaves a junction off the straight line (also how far "straight" through a
+    #: junction bends: NAVSIM's TTC projects the ego along its heading, into queues across a bent junction)
+    max_bend_deg: float = 12.0
     edge_removal_probability: float = 0.15
     lane_width_m: float = 3.5
     lane_width_jitter_m: float = 0.2
@@ -367,7 +369,14 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
         lanes[fwd[0]].oncoming_fid = bwd[0]
         lanes[bwd[0]].oncoming_fid = fwd[0]
         for rb, group in ((rb_f, fwd), (rb_b, bwd)):
-            poly = shapely.union_all([lanes[f].polygon() for f in group]).buffer(0.01).buffer(-0.01)
+            # the roadblock (lane group) is the paved road of its direction, kerb to centre line: its lanes
+            # and the shoulder beside the rightmost one (as nuPlan's lane groups reach the road edge)
+            last = lanes[group[-1]]
+            shoulder = Polygon(np.concatenate([offset_polyline(last.xy, last.heading, -0.5 * last.width_m + 0.05),
+                                               offset_polyline(last.xy, last.heading, -0.5 * last.width_m
+                                                               - config.shoulder_width_m)[::-1]]))
+            poly = shapely.union_all([lanes[f].polygon() for f in group] + [shoulder.buffer(0)])
+            poly = poly.buffer(0.01).buffer(-0.01)
             if poly.geom_type != "Polygon":
                 poly = poly.convex_hull
             lb, rbd = ids("boundary"), ids("boundary")

@@ -7,7 +7,10 @@ readers; shared/spec/navsim-data.md 1.1 and 5.1, nuplan-formats.md 1 and 7):
   ROOT/navsim_logs/synth/<log_name>.pkl             OpenScene log pickles (data_split "synth")
   ROOT/sensor_blobs/synth/<log_name>/MergedPointCloud/<token>.pcd   LiDAR sweeps (with --lidar)
   ROOT/sensor_blobs/synth/<log_name>/CAM_*/<token>.jpg             camera images (--cameras front|all)
-  ROOT/splits/train_test_split/synth_{train,test}.yaml (+ scene_filter/...)  split by log (~80/20)
+  ROOT/splits/train_test_split/synth_{train,test}.yaml (+ scene_filter/...)  split by log (~80/20), all windows
+  ROOT/splits/train_test_split/synth_nav{train,test}.yaml     NAVSIM-style challenging scenes (navsplits.py)
+  ROOT/splits/nav_scene_scores.parquet              the constant-velocity and expert PDMS of every window
+  ROOT/situations.csv, ROOT/scene_situations.parquet  the behaviour mix: share of scenes per situation
   ROOT/manifest.json                                stage "synth"
 
 Every frame lists all 8 CAM_* entries (data_path and calibration); images are rendered (`camera.py`) for
@@ -27,20 +30,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
+from pipelines.core.atomic import atomic_path, write_text_atomic
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig, run_tasks
 from pipelines.core.failures import FAILURES_NAME, Failure, write_failures
 from pipelines.core.manifest import write_manifest
 from pipelines.core.progress import NullProgress, Progress
-from pipelines.scenes.filters import SceneFilter, write_split
+from pipelines.scenes.filters import write_split
 from pipelines.scenes.logs import write_log
+from pipelines.scenes.images import write_jpeg
 from pipelines.scenes.maps import write_map_root
 from pipelines.scenes.model import MAP_LOCATIONS, Log
-from pipelines.scenes.images import write_jpeg
 from pipelines.scenes.pcd import write_pcd
+from .behaviour import SITUATIONS, scene_situations, situation_shares
 from .camera import camera_names
 from .mapwrite import network_layers
+from .navsplits import SCORES_NAME, WINDOWS, NavFilterTask, nav_filter, score_log, write_scores
 from .roads import NetworkConfig, RoadNetwork, build_network
 from .world import BASE_TIME, WorldConfig, build_frames, camera_images, simulate_log
 
@@ -48,6 +56,9 @@ logger = logging.getLogger(__name__)
 
 STAGE = "synth"
 DATA_SPLIT = "synth"
+SPLIT_NAMES = ("synth_train", "synth_test", "synth_navtrain", "synth_navtest")
+SITUATIONS_CSV = "situations.csv"
+SITUATIONS_PARQUET = "scene_situations.parquet"
 
 
 @dataclass(frozen=True)
@@ -57,7 +68,9 @@ class SynthConfig:
     logs: number of logs; frames_per_log: 2 Hz frames per log (>= 14 for one NAVSIM scene);
     maps: how many of the four cities the logs are spread over (all four maps are always written);
     seed: the world seed; lidar: write LiDAR sweeps; cameras: which camera images to render (none,
-    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test.
+    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test; nav_splits: also
+    select synth_navtrain / synth_navtest the way NAVSIM selected navtrain / navtest (v1 PDMS of every
+    window, about 0.1 s per window).
     """
 
     logs: int = 20
@@ -67,6 +80,7 @@ class SynthConfig:
     lidar: bool = True
     cameras: str = "front"
     test_fraction: float = 0.2
+    nav_splits: bool = True
     network: NetworkConfig = field(default_factory=NetworkConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -133,10 +147,14 @@ def generate_log(task: LogTask) -> dict[str, Any]:
         n_images += 1
     write_log(root / "navsim_logs" / DATA_SPLIT / f"{name}.pkl", Log(name=name, frames=tuple(frames)))
     cmd = np.stack([f.driving_command for f in frames]).sum(axis=0)
+    turns = [net.lanes[int(f)].turn if net.lanes[int(f)].kind == "connector" else "" for f in sim.ego_lane]
+    scenes = scene_situations(sim.ego, turns, sim.maneuvers, sim.reasons, sim.frame_steps,
+                              num_history=WINDOWS.num_history_frames, num_future=WINDOWS.num_future_frames)
     return {"log_name": name, "map_location": location, "frames": len(frames), "points": n_points,
             "images": n_images,
             "commands": cmd.tolist(), "maneuvers": sorted(set(sim.maneuvers) - {""}),
-            "distance_m": float(np.sum(np.hypot(*np.diff(sim.ego[:, :2], axis=0).T)))}
+            "distance_m": float(np.sum(np.hypot(*np.diff(sim.ego[:, :2], axis=0).T))),
+            "scene_situations": [(frames[f].token, sorted(labels)) for f, labels in scenes]}
 
 
 def _clear_outputs(root: Path) -> None:
@@ -144,13 +162,55 @@ def _clear_outputs(root: Path) -> None:
         if p.exists():
             shutil.rmtree(p)
     tts = root / "splits" / "train_test_split"
-    for name in ("synth_train", "synth_test"):
+    for name in SPLIT_NAMES:
         for p in (tts / f"{name}.yaml", tts / "scene_filter" / f"{name}.yaml"):
             if p.exists():
                 p.unlink()
-    for p in (root / "manifest.json", root / FAILURES_NAME):
+    for p in (root / "manifest.json", root / FAILURES_NAME, root / "splits" / SCORES_NAME, root / SITUATIONS_CSV,
+              root / SITUATIONS_PARQUET):
         if p.exists():
             p.unlink()
+
+
+def _nav_splits(root: Path, logs: list[str], train: list[str], test: list[str], executor: ExecutorConfig,
+                progress: Progress, failures: list[Failure], fail_fast: bool) -> dict[str, int]:
+    """Score every window of every log (navsplits.score_log, sharded by log) and write synth_navtrain /
+    synth_navtest and the scores file; returns the scene counts."""
+    log_dir = root / "navsim_logs" / DATA_SPLIT
+    tasks = [NavFilterTask(str(log_dir / f"{name}.pkl"), str(root / "maps")) for name in logs]
+    per_log: dict[str, list[dict[str, Any]]] = {}
+    progress.start(len(tasks), "nav splits")
+    for task, outcome in run_tasks(score_log, tasks, executor):
+        if isinstance(outcome, Exception):
+            failures.append(Failure.from_exception(STAGE, Path(task.log_path).stem, outcome))
+            logger.error("nav-split scoring of %s failed: %s", task.log_path, outcome)
+            if fail_fast:
+                break
+        else:
+            per_log[Path(task.log_path).stem] = outcome
+        progress.advance()
+    progress.stop()
+    scores = [r for name in sorted(per_log) for r in per_log[name]]
+    write_scores(root / "splits" / SCORES_NAME, scores)
+    counts = {}
+    for name, split_logs_ in (("synth_navtrain", train), ("synth_navtest", test)):
+        filt = nav_filter(split_logs_, scores)
+        write_split(root / "splits", name, DATA_SPLIT, filt)
+        counts[f"{name}_scenes"] = len(filt.tokens)
+    return counts
+
+
+def _write_situations(root: Path, rows: list[dict[str, Any]], shares: dict[str, float]) -> None:
+    """situations.csv (situation, scenes, share) and scene_situations.parquet (token, log_name, situations)."""
+    n = sum(len(r["scene_situations"]) for r in rows)
+    lines = ["situation,scenes,share"] + [f"{s},{round(shares[s] * n)},{shares[s]:.4f}" for s in SITUATIONS]
+    write_text_atomic(root / SITUATIONS_CSV, "\n".join(lines) + "\n")
+    table = pa.table({
+        "token": pa.array([tok for r in rows for tok, _ in r["scene_situations"]], pa.string()),
+        "log_name": pa.array([r["log_name"] for r in rows for _ in r["scene_situations"]], pa.string()),
+        "situations": pa.array([labels for r in rows for _, labels in r["scene_situations"]], pa.list_(pa.string()))})
+    with atomic_path(root / SITUATIONS_PARQUET) as tmp:
+        pq.write_table(table, tmp)
 
 
 def split_logs(names: list[str], test_fraction: float) -> tuple[list[str], list[str]]:
@@ -213,16 +273,21 @@ def generate_world(config: SynthConfig, root: str | Path, executor: ExecutorConf
     train, test = split_logs([r["log_name"] for r in rows], config.test_fraction)
     splits_dir = root / "splits"
     for name, logs in (("synth_train", train), ("synth_test", test)):
-        write_split(splits_dir, name, DATA_SPLIT,
-                    SceneFilter(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True,
-                                log_names=tuple(logs)))
+        write_split(splits_dir, name, DATA_SPLIT, WINDOWS.replace(log_names=tuple(logs)))
+    nav = {}
+    if config.nav_splits and rows:
+        nav = _nav_splits(root, [r["log_name"] for r in rows], train, test, executor, progress, failures, fail_fast)
+    per_scene = [set(labels) for r in rows for _, labels in r["scene_situations"]]
+    shares = situation_shares(per_scene)
+    _write_situations(root, rows, shares)
     if failures:
         write_failures(root / FAILURES_NAME, failures)
     commands = np.sum([r["commands"] for r in rows], axis=0).tolist() if rows else [0, 0, 0, 0]
     counts = {"logs": len(rows), "frames": int(sum(r["frames"] for r in rows)),
               "points": int(sum(r["points"] for r in rows)), "images": int(sum(r["images"] for r in rows)),
-              "train_logs": len(train), "test_logs": len(test),
-              "failed": len(failures), "commands_left_straight_right_unknown": commands}
+              "train_logs": len(train), "test_logs": len(test), "scenes": len(per_scene), **nav,
+              "failed": len(failures), "commands_left_straight_right_unknown": commands,
+              "situation_shares": shares}
     write_manifest(root, STAGE, config, inputs={}, dims={"data_split": DATA_SPLIT, "frame_interval_s": 0.5,
                                                           "frames_per_log": config.frames_per_log,
                                                           "lidar": config.lidar,

@@ -175,15 +175,16 @@ class LanePath:
 
 
 def random_lane_walk(net: RoadNetwork, start_fid: int, length_m: float, rng: np.random.Generator,
-                     avoid: set[int] = frozenset(), no_left: bool = False) -> list[int]:
+                     avoid: set[int] = frozenset(), avoid_turns: tuple[str, ...] = ()) -> list[int]:
     """A random sequence of lanes/connectors from `start_fid` of at least `length_m` (or until a dead end);
-    `no_left`: avoid left-turn connectors where another way exists (bicycles riding at the road edge)."""
+    `avoid_turns`: connector turns ("left", "right") taken only where no other way exists (bicycles at the
+    road edge avoid left turns; trucks, whose box would sweep the neighbouring lanes in a turn, avoid both)."""
     fids, total = [start_fid], net.lanes[start_fid].length
     while total < length_m:
         succ = [f for f in net.lanes[fids[-1]].successors
                 if f not in avoid and not any(g in avoid for g in net.lanes[f].successors)]
-        if no_left and any(net.lanes[f].turn != "left" for f in succ):
-            succ = [f for f in succ if net.lanes[f].turn != "left"]
+        if avoid_turns and any(net.lanes[f].turn not in avoid_turns for f in succ):
+            succ = [f for f in succ if net.lanes[f].turn not in avoid_turns]
         if not succ:
             break
         f = succ[int(rng.integers(len(succ)))]
@@ -261,6 +262,43 @@ class Occupancy:
 
     def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:
         self.by_lane.setdefault(fid, []).append((s, v, length, ident))
+
+
+def crosswalk_people(net: RoadNetwork, agents: list["Agent"]) -> dict[int, list[tuple[float, float]]]:
+    """People on crosswalks: crosswalk fid -> [(position along the crossing m, speed along it m/s)], the
+    crossing axis running from the crosswalk's end `a` to its end `b`."""
+    out: dict[int, list[tuple[float, float]]] = {}
+    for a in agents:
+        if a.name != "pedestrian" or a.crosswalk is None or not a.active:
+            continue
+        cw = net.crosswalks[a.crosswalk]
+        axis = (cw.b - cw.a) / np.linalg.norm(cw.b - cw.a)
+        out.setdefault(cw.fid, []).append((float((a.x - cw.a[0]) * axis[0] + (a.y - cw.a[1]) * axis[1]),
+                                           float(a.vx * axis[0] + a.vy * axis[1])))
+    return out
+
+
+def crosswalk_blocked(net: RoadNetwork, lane_fid: int, cw_fid: int, people: dict[int, list[tuple[float, float]]],
+                      margin_m: float = 1.0, horizon_s: float = 2.5) -> bool:
+    """True if someone on crosswalk `cw_fid` is in lane `lane_fid`'s part of it (its width plus `margin_m`),
+    or walks towards that part and reaches it within `horizon_s`."""
+    if cw_fid not in people:
+        return False
+    cache = net.__dict__.setdefault("_crosswalk_lane_u", {})
+    key = (lane_fid, cw_fid)
+    if key not in cache:
+        ln, cw = net.lanes[lane_fid], net.crosswalks[cw_fid]
+        c0 = next(c[0] for c in ln.crosswalks if c[2] == cw_fid)
+        p = ln.xy[min(int(np.searchsorted(ln.s, c0)), len(ln.s) - 1)]
+        axis = (cw.b - cw.a) / np.linalg.norm(cw.b - cw.a)
+        cache[key] = float((p - cw.a) @ axis)
+    u_lane = cache[key]
+    half = 0.5 * net.lanes[lane_fid].width_m + margin_m
+    for u, du in people[cw_fid]:
+        off = u_lane - u
+        if abs(off) < half or (off * du > 0 and abs(off) - half < horizon_s * abs(du)):
+            return True
+    return False
 
 
 def time_to_cover(distance_m: float, v: float, accel_mps2: float = 1.4, v_max: float = 15.0) -> float:

@@ -26,7 +26,8 @@ from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
-                      Occupancy, draw_wander, exit_blocked, idm_scalar, must_yield, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
+                      Occupancy, crosswalk_blocked, crosswalk_people, draw_wander, exit_blocked, idm_scalar, lane_leader,
+                      must_yield, place_on_walk, random_lane_walk, time_to_cover)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -52,7 +53,7 @@ class WorldConfig:
     blocked_lane_probability: float = 0.2
     #: share of logs that start on a two-way single-lane road with a broken-down car or a work zone ahead
     #: and a gap in the oncoming traffic (the expert overtakes through the oncoming lane)
-    overtake_scenario_probability: float = 0.3
+    overtake_scenario_probability: float = 0.15
     max_bicycles: int = 3
     #: other vehicles' and bicycles' lateral wander about their path (see `traffic.draw_wander`), metres
     vehicle_wander_amplitude_m: tuple[float, float] = (0.05, 0.12)
@@ -82,6 +83,8 @@ class SimResult:
     ego: (T, 6) x, y, yaw, v, a, yaw_rate; ego_lane: (T,) lane fid; ref_heading: (T,); t: (T,) seconds.
     frames_objects: per frame, dict of arrays (ident, name, xy, yaw, size, vxy).
     future_path: (P, 2) the ego's driven positions followed by its planned reference (for commands).
+    maneuvers, reasons: (T,) the ego's manoeuvre ("", "lane_change", "overtake", "nudge") and what limits its speed
+    (`expert.Ego.step`: "free", "curve", "lead_<class>", "red", "amber", "junction_busy", "yield", ...).
     """
 
     ego: np.ndarray
@@ -94,6 +97,7 @@ class SimResult:
     route: list[int]
     lights: list[list[tuple[int, bool]]]
     maneuvers: list[str]
+    reasons: list[str]
 
 
 # --------------------------------------------------------------------------------------------- setup
@@ -130,7 +134,8 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         if overtake:  # a gap in the oncoming traffic: nobody starts on the oncoming lane
             no_spawn.add(int(start.oncoming_fid))
         if rng.random() < 0.5:  # a broken-down car, often pulled over half onto the shoulder
-            shift = -float(rng.uniform(0.6, 1.3)) if rng.random() < 0.6 and start.right_fid is None else 0.0
+            # (most are pulled over by 1.3-2 m, half onto the shoulder, and are passed within the own lane)
+            shift = -float(rng.uniform(1.3, 2.0)) if rng.random() < 0.6 and start.right_fid is None else 0.0
             agents.append(Agent(ident, "vehicle", np.array([4.7, 1.95, 1.6]), bx - shift * np.sin(bh),
                                 by + shift * np.cos(bh), bh))
             ident += 1
@@ -148,7 +153,7 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     for _ in range(int(rng.integers(0, cfg.max_bicycles + 1)) if edge else 0):
         ln = edge[int(rng.integers(len(edge)))]
         s = float(rng.uniform(2.0, ln.length - 5.0))
-        path = LanePath(net, random_lane_walk(net, ln.fid, 300.0, rng, blocked, no_left=True)).arrays()
+        path = LanePath(net, random_lane_walk(net, ln.fid, 300.0, rng, blocked, avoid_turns=("left",))).arrays()
         v = float(rng.uniform(*cfg.bicycle_speed_mps))
         agents.append(Agent(ident, "bicycle", np.array([1.8, 0.6, 1.7]), path=path, s=s, v=v, v0=v,
                             lateral_m=-(0.5 * ln.width_m + 0.8)))
@@ -170,12 +175,17 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         fid, s = cands[i]
         ln = net.lanes[fid]
         x, y = ln.xy[min(int(np.searchsorted(ln.s, s)), len(ln.s) - 1)]
-        if np.hypot(x - ex, y - ey) < 14.0:
+        # keep clear of the ego: 14 m all round, and on its own lane ahead the distance it covers in 2.5 s
+        d_ego = float(np.hypot(x - ex, y - ey))
+        if d_ego < 14.0 or (fid == start.fid and 0.0 < s - s0 < max(14.0, 2.5 * v0 + EGO_FRONT_M)):
             continue
         truck = rng.random() < 0.08
+        walk = random_lane_walk(net, fid, 450.0, rng, blocked, avoid_turns=("left", "right") if truck else ())
+        # a truck's box (8-11 m) would sweep the neighbouring lanes in a junction turn: trucks only go straight
+        truck = truck and all(net.lanes[f].turn in ("", "straight") for f in walk)
         size = np.array([rng.uniform(8, 11), 2.5, 3.3]) if truck else \
             np.array([rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.05), rng.uniform(1.45, 1.9)])
-        path = LanePath(net, random_lane_walk(net, fid, 450.0, rng, blocked)).arrays()
+        path = LanePath(net, walk).arrays()
         v = float(rng.uniform(0.5, 0.9) * ln.speed_limit_mps)
         a = Agent(ident, "vehicle", size, path=path, s=s, v=v, v0=ln.speed_limit_mps * rng.uniform(0.85, 1.05))
         agents.append(a)
@@ -278,7 +288,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
     n_total = n_warm + n_log + n_tail
     idm = IDMParams()
     stop_idm = IDMParams(time_gap_s=0.8, min_gap_m=0.5)
-    ego_tr, lane_tr, head_tr, man_tr = [], [], [], []
+    ego_tr, lane_tr, head_tr, man_tr, why_tr = [], [], [], [], []
     frames_objects, lights = [], []
     frame_steps = []
     lit = [i for i in net.intersections.values() if i.lit]
@@ -308,8 +318,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             occ.next_turn[-1] = net.lanes[ego.path.fids[ek + 1]].turn
         if eln.kind == "connector" and eln.lit:
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
-        crosswalk_busy = {a.crosswalk for a in agents if a.name == "pedestrian" and a.crosswalk is not None
-                          and a.active}
+        crosswalk_busy = crosswalk_people(net, agents)
         # traffic is advanced every `traffic_substeps` steps and its objects are captured at those steps
         # (before advancing): on the steps in between the captured objects are this much behind time t
         lag = (step % cfg.traffic_substeps) * dt
@@ -321,6 +330,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             lane_tr.append(ego.lane_fid)
             head_tr.append(ego.ref_heading)
             man_tr.append(ego.maneuver)
+            why_tr.append(ego.why)
             if (step - n_warm) % per_frame == 0 and (step - n_warm) // per_frame < cfg.frames_per_log:
                 frame_steps.append(step - n_warm)
                 frames_objects.append(_lagged(objs_now, lag))
@@ -345,7 +355,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
     return SimResult(ego=np.array(ego_tr), ego_lane=np.array(lane_tr), ref_heading=np.array(head_tr),
                      t=np.arange(len(ego_tr)) * dt, frame_steps=np.array(frame_steps),
                      frames_objects=frames_objects, future_path=future_path, route=route, lights=lights,
-                     maneuvers=man_tr)
+                     maneuvers=man_tr, reasons=why_tr)
 
 
 def _route_roadblocks(net: RoadNetwork, lane_trace: list[int], ego: Ego) -> list[int]:
@@ -382,7 +392,7 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
         ln = net.lanes[a.path.fids[k]]
         stop = None
         for c0, c1, cw in ln.crosswalks:
-            if cw in crosswalk_busy and start + c0 - 1.0 > front - 0.3:
+            if start + c0 - 1.0 > front - 0.3 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy):
                 stop = start + c0 - 1.0
                 break
         if stop is None and ln.kind == "connector" and not ln.lit and ln.fid not in a.committed:

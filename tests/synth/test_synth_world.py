@@ -5,6 +5,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import shapely
 import yaml
@@ -18,8 +19,10 @@ from pipelines.scenes.maps import load_map
 from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
 from pipelines.scenes.images import read_jpeg
 from pipelines.scenes.pcd import read_pcd
+from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
 from pipelines.synth.mapwrite import drivable_union, network_layers
+from pipelines.synth.navsplits import SCORES_NAME, constant_velocity_poses
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
@@ -265,3 +268,42 @@ def test_point_clouds_hit_boxes(world):
             inside = (np.abs(lx) < b[3] / 2 + 0.1) & (np.abs(ly) < b[4] / 2 + 0.1) & (pts[2] > 0.2) & (pts[2] < b[2] + b[5] / 2 + 0.1)
             hits += int(inside.any())
     assert hits > 0
+
+
+def test_nav_splits_follow_navsims_rule(world):
+    """synth_navtrain / synth_navtest hold exactly the windows of synth_train / synth_test where the
+    constant-velocity agent scores PDMS < 0.8 and the expert PDMS >= 0.8 (v1), as NAVSIM selected its splits."""
+    scores = pq.read_table(world / "splits" / SCORES_NAME).to_pylist()
+    assert len(scores) == 3 * (16 - 14 + 1)
+    for r in scores:
+        assert r["kept"] == (r["cv_pdms"] < 0.8 and r["human_pdms"] >= 0.8)
+    for nav, base in (("synth_navtrain", "synth_train"), ("synth_navtest", "synth_test")):
+        split, all_windows = resolve_split(nav, world), resolve_split(base, world)
+        kept = {r["token"] for r in scores if r["kept"] and r["log_name"] in all_windows.scene_filter.log_names}
+        tokens = {w.token for p in list_logs(split.log_dir, split.scene_filter.log_names)
+                  for w in scene_windows(read_log(p), split.scene_filter)}
+        assert tokens == kept and split.scene_filter.frame_interval == 1
+    counts = read_manifest(world, stage="synth").counts
+    assert counts["synth_navtrain_scenes"] + counts["synth_navtest_scenes"] == sum(r["kept"] for r in scores)
+
+
+def test_constant_velocity_agent_poses():
+    poses = constant_velocity_poses(np.array([3.0, 4.0]))
+    assert poses.shape == (8, 3) and np.allclose(poses[:, 0], 2.5 * np.arange(1, 9)) and not poses[:, 1:].any()
+
+
+def test_behaviour_mix_covers_every_situation(city_sims):
+    """Over 24 logs the expert changes lanes, passes obstacles, turns both ways and goes straight at
+    junctions, follows and stops behind vehicles, waits at red lights, yields to vehicles and people and
+    sets off from stops; every scene carries a label, "cruise" only alone."""
+    nets, cfg, results = city_sims
+    per_scene = []
+    for net, sim in results:
+        turns = [net.lanes[int(f)].turn if net.lanes[int(f)].kind == "connector" else "" for f in sim.ego_lane]
+        scenes = scene_situations(sim.ego, turns, sim.maneuvers, sim.reasons, sim.frame_steps)
+        assert [f for f, _ in scenes] == list(range(3, cfg.frames_per_log - 10))
+        per_scene += [labels for _, labels in scenes]
+    shares = situation_shares(per_scene)
+    assert set(shares) == set(SITUATIONS) and all(0.0 <= v <= 1.0 for v in shares.values())
+    assert all(shares[s] > 0 for s in SITUATIONS), shares
+    assert all(labels == {"cruise"} or "cruise" not in labels for labels in per_scene)
