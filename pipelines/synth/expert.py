@@ -43,7 +43,7 @@ class ExpertConfig:
     #: a lit junction is entered only if the ego clears its connector (accelerating at clear_accel_mps2 up
     #: to the connector's curve speed) clear_margin_s before the light turns red: NAVSIM's TLC fails a
     #: trajectory that overlaps a red connector at any step
-    clear_margin_s: float = 0.3
+    clear_margin_s: float = 0.8
     clear_accel_mps2: float = 1.5
     plan_horizon_m: float = 160.0
     idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
@@ -244,14 +244,17 @@ class Ego:
         # the leader along the lane graph: vehicles ahead on the planned lanes and on connectors merging
         # into the same lane (aligned at the merge point), which the corridor sees late or not at all
         lgap, lv = lane_leader(net, p, self.s + 0.5 * (EGO_FRONT_M - EGO_REAR_M), EGO_FRONT_M + EGO_REAR_M, -1, occ)
+        lead = (gap, v_lead)
         if lgap < np.inf:
             a_lane = float(idm_accel(self.v, v0, lgap, lv, cfg.idm))
+            if lgap < gap:
+                lead = (lgap, lv)
             if a_lane < acc:
                 acc, lead_name, gap = a_lane, "vehicle", min(gap, lgap)
         why = "free"
         if lead_name and acc < 0.5 * cfg.idm.max_accel_mps2 * (1.0 - (self.v / max(v0, 0.1)) ** 4):
             why = "lead_" + lead_name
-        stop_gap, stop_why = self._stop_gap(t, k, junction_busy, crosswalk_busy, occ)
+        stop_gap, stop_why = self._stop_gap(t, k, junction_busy, crosswalk_busy, occ, lead)
         if stop_gap < np.inf:
             a_stop = float(idm_accel(self.v, v0, stop_gap, 0.0, cfg.stop_idm))
             if a_stop < acc:
@@ -312,11 +315,12 @@ class Ego:
 
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
-                  occ: Occupancy) -> tuple[float, str]:
+                  occ: Occupancy, lead: tuple[float, float] = (np.inf, 0.0)) -> tuple[float, str]:
         """Bumper gap to the nearest stop point ahead (inf if none) and why the ego stops there: "red"
         (red light), "amber" (green or amber that turns red before the ego could clear the junction),
         "junction_busy" (cross traffic inside), "yield" (a permissive left turn yields to oncoming
-        traffic), "exit_blocked" (no room after the junction) or "crosswalk" (people on it)."""
+        traffic), "exit_blocked" (no room after the junction) or "crosswalk" (people on it). `lead`: (bumper
+        gap m, speed m/s) of the vehicle ahead, which caps the speed at which a junction can be cleared."""
         net, p, cfg = self.net, self.path, self.cfg
         front = self.s + EGO_FRONT_M
         for k in range(k0, len(p.fids)):
@@ -347,7 +351,9 @@ class Ego:
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
             v_lim = float(min(ln.speed_limit_mps,
                               np.sqrt(cfg.max_lateral_accel_mps2 / max(np.abs(ln.curvature).max(), 1e-4))))
-            t_clear = time_to_cover(clear, self.v, cfg.clear_accel_mps2, max(v_lim, 3.0)) + cfg.clear_margin_s
+            if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
+                v_lim = min(v_lim, max(lead[1], 1.5))
+            t_clear = time_to_cover(clear, self.v, cfg.clear_accel_mps2, max(v_lim, 1.5)) + cfg.clear_margin_s
             gap = stop - front
             need = self.v ** 2 / (2.0 * max(gap, 0.1))
             if not red and not busy and t_red > t_clear:
@@ -464,11 +470,11 @@ class Ego:
         lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
         if s_obs1 + 30.0 > lane_start + lane.length:
             return
-        # the shift out takes about lane_change_time_s at the current speed (at least 9 m): when it does not
-        # fit before the obstacle, keep slowing down behind it and decide again
+        # the shift out takes about lane_change_time_s at the current speed (at least 6 m, from a stop behind
+        # the obstacle): when it does not fit before the obstacle, keep slowing down behind it and decide again
         up1 = s_obs0 - 1.5 if gap < 12.0 else s_obs0 - 5.0
         available = up1 - (self.s + 1.0)
-        required = max(9.0, self.cfg.lane_change_time_s * self.v)
+        required = max(6.0, self.cfg.lane_change_time_s * self.v)
         if available < required:
             return
         up0 = up1 - min(available, max(required, 28.0))

@@ -104,11 +104,11 @@ class SimResult:
 def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     lanes = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0]
     overtake = rng.random() < cfg.overtake_scenario_probability
-    two_way_single = [ln for ln in lanes if ln.length > 125.0 and ln.oncoming_fid is not None
+    two_way_single = [ln for ln in lanes if ln.length > 105.0 and ln.oncoming_fid is not None
                       and len(net.roadblocks[ln.group_fid].lane_fids) == 1 and not ln.crosswalks]
     if overtake and two_way_single:
         start = two_way_single[int(rng.integers(len(two_way_single)))]
-        s0 = float(rng.uniform(5.0, start.length - 120.0))
+        s0 = float(rng.uniform(5.0, start.length - 100.0))
     else:
         overtake = False
         start = lanes[int(rng.integers(len(lanes)))]

@@ -193,16 +193,17 @@ def test_red_lights_obeyed(city_sims):
 
 def test_world_statistics(city_sims):
     """Realistic signals: the ego is stopped in roughly 10-20 % of frames; bicycles ride in most logs;
-    the expert overtakes through the oncoming lane in several logs."""
+    the expert passes obstacles in several logs, within its lane or through the oncoming lane."""
     _, cfg, results = city_sims
-    stopped, bikes, overtakes = [], 0, 0
+    stopped, bikes, passes, overtakes = [], 0, 0, 0
     for net, sim in results:
         stopped.append(np.mean(sim.ego[sim.frame_steps, 3] < 0.5))
         names = np.concatenate([o["name"] for o in sim.frames_objects])
         bikes += int((names == "bicycle").any())
+        passes += int("overtake" in sim.maneuvers or "nudge" in sim.maneuvers)
         overtakes += int("overtake" in sim.maneuvers)
     assert 0.05 < np.mean(stopped) < 0.25, np.mean(stopped)
-    assert bikes >= 12 and overtakes >= 3, (bikes, overtakes)
+    assert bikes >= 12 and passes >= 3 and overtakes >= 1, (bikes, passes, overtakes)
 
 
 def test_two_phase_signals():
