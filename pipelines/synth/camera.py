@@ -164,7 +164,11 @@ class PolygonSoup:
         return PolygonSoup(self.verts[idx], new_off, self.colours[sel], self.bbox[sel])
 
 
-def _rings(geom: shapely.Geometry, tolerance_m: float = 0.02) -> list[np.ndarray]:
+#: polygons are simplified to this tolerance (Douglas-Peucker): the fill cost grows with the vertex count
+SIMPLIFY_M = 0.03
+
+
+def _rings(geom: shapely.Geometry, tolerance_m: float = SIMPLIFY_M) -> list[np.ndarray]:
     """Exterior rings (n, 2), without the closing point, of a (multi)polygon, simplified."""
     geom = shapely.simplify(geom, tolerance_m)
     parts = getattr(geom, "geoms", [geom])
@@ -173,7 +177,11 @@ def _rings(geom: shapely.Geometry, tolerance_m: float = 0.02) -> list[np.ndarray
 
 
 def _band(xy: np.ndarray, heading: np.ndarray, left_m: float, right_m: float) -> np.ndarray:
-    """(2M, 2) polygon of the strip between the offsets `right_m` < `left_m` of a polyline."""
+    """(2M', 2) polygon of the strip between the offsets `right_m` < `left_m` of a polyline (M, 2) with headings
+    (M,), on the polyline's vertices that survive a Douglas-Peucker simplification to SIMPLIFY_M."""
+    kept = np.asarray(shapely.simplify(shapely.LineString(xy), SIMPLIFY_M).coords)
+    idx = np.unique(np.argmin(np.linalg.norm(xy[:, None] - kept[None], axis=-1), axis=0))
+    xy, heading = xy[idx], heading[idx]
     return np.concatenate([offset_polyline(xy, heading, left_m), offset_polyline(xy, heading, right_m)[::-1]])
 
 

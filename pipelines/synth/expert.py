@@ -54,8 +54,11 @@ class ExpertConfig:
     pass_clearance_m: float = 0.7
     #: passing an obstacle within the own lane (the ego's centre stays in it, so NAVSIM's driving-direction
     #: check holds) is allowed with this smaller clearance
-    pass_in_lane_clearance_m: float = 0.45
+    pass_in_lane_clearance_m: float = 0.6
     lane_change_time_s: float = 4.0
+    #: a permissive left turn waits for a gap of this long in the oncoming traffic (NAVSIM's TTC fails a
+    #: turn that oncoming cars pass close in front of)
+    left_turn_gap_s: float = 7.0
     #: smooth lateral wander about the reference (sum of two sinusoids in distance travelled): drivers do
     #: not ride the centreline to the millimetre; amplitudes (m) and wavelengths (m) are drawn per log
     wander_amplitude_m: tuple[float, float] = (0.06, 0.12)
@@ -158,6 +161,14 @@ class Ego:
                 self.path.append(f)
             self.path.arrays()
 
+    def _wander_gain(self, s: float) -> float:
+        """1 away from manoeuvres, fading smoothly to 0 over the 10 m before a lateral ramp and back after it:
+        a lane change or a pass keeps its planned clearance."""
+        if not self.ramps:
+            return 1.0
+        a, b = min(r[0] for r in self.ramps), max(r[1] for r in self.ramps)
+        return float(1.0 - smoothstep5((s - a + 10.0) / 10.0) + smoothstep5((s - b) / 10.0))
+
     def ramps_active(self) -> bool:
         return bool(self.ramps) and any(self.s < s1 + 1.0 for _, s1, _ in self.ramps)
 
@@ -168,7 +179,7 @@ class Ego:
 
         Args:
             objs: arrays over N objects: xy (N, 2), yaw (N,), size (N, 3), vxy (N, 2), static (N,) bool,
-                ident (N,) int.
+                is_vru (N,) bool (pedestrians and bicycles: their motion 1.5 s ahead counts too), ident (N,) int.
         Returns:
             (bumper gap m, speed along the path m/s, object index or -1, object is static).
         """
@@ -203,8 +214,8 @@ class Ego:
             s_obj = p.s[idx][j]
             ahead = s_obj > self.s + 0.5
             gap = s_obj - self.s - EGO_FRONT_M - lon_ext
-            if shift_t > 0:  # prediction: only people and slow movers stepping into the corridor
-                inside &= objs["is_ped"]
+            if shift_t > 0:  # prediction: people and bicycles moving into the corridor
+                inside &= objs["is_vru"]
             ok = inside & ahead
             if np.any(ok):
                 i = int(np.argmin(np.where(ok, gap, np.inf)))
@@ -277,7 +288,7 @@ class Ego:
         ld = max(cfg.lookahead_min_m, cfg.lookahead_gain_s * self.v + 3.0)
         st = self.s + ld
         tx, ty, th = p.pose_at(st)
-        d = float(self.offset(np.array(st))) + wander_at(self.wander, self.odo + ld)[0]
+        d = float(self.offset(np.array(st))) + self._wander_gain(st) * wander_at(self.wander, self.odo + ld)[0]
         tx, ty = tx - d * np.sin(th), ty + d * np.cos(th)
         alpha = np.arctan2(ty - self.y, tx - self.x) - self.yaw
         alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
@@ -345,7 +356,7 @@ class Ego:
                 self.committed.add(ln.fid)
                 continue
             cross = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase})
-            yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1)
+            yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1, cfg.left_turn_gap_s)
             busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s

@@ -1,7 +1,7 @@
 """Procedural road networks for the synthetic world: lanes, connectors, roadblocks, intersections, lights.
 
-What it computes: a jittered grid of junctions joined by two-way roads (straight or curved cubic
-Beziers) with one to three lanes per direction (~3.5 m wide), four-way, T and L junctions with lane
+What it computes: a jittered grid of junctions joined by two-way roads (straight, or bowed away from the
+node-to-node line in between and running along it at the junctions) with one to three lanes per direction (~3.5 m wide), four-way, T and L junctions with lane
 connectors, signalised junctions (three or more arms) with two-phase signals (opposing approaches green
 together, left turns permissive: they yield to oncoming traffic; green, amber, all-red; cycle ~27-34 s, reds ~13-20 s,
 independent offsets per junction), mid-block
@@ -44,11 +44,12 @@ class NetworkConfig:
     grid_nodes_x: int = 4
     grid_nodes_y: int = 3
     block_length_m: float = 160.0
-    jitter_m: float = 10.0
+    jitter_m: float = 6.0
     curved_road_probability: float = 0.4
-    #: how far a curved road leaves a junction off the straight line (also how far "straight" through a
-    #: junction bends: NAVSIM's TTC projects the ego along its heading, into queues across a bent junction)
-    max_bend_deg: float = 12.0
+    #: the steepest heading change of a curved road against its node-to-node chord (at both ends the road
+    #: runs along the chord, so that NAVSIM's TTC, which projects the ego along its heading, does not point
+    #: a car crossing a junction at the queue waiting on the far side)
+    max_bend_deg: float = 10.0
     edge_removal_probability: float = 0.15
     lane_width_m: float = 3.5
     lane_width_jitter_m: float = 0.2
@@ -337,10 +338,17 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
     for k, e in enumerate(edge_info):
         pa, pb = nodes[e["a"]], nodes[e["b"]]
         ang = np.arctan2(*(pb - pa)[::-1])
-        ua, ub = _unit(ang + e["bend"]), _unit(ang + np.pi - e["bend"])
+        # roads leave junctions along the node-to-node chord (so opposite arms line up and "straight" through
+        # a junction is straight) and curved roads bow away from it in between: a lateral offset
+        # amp * sin^2(pi u) along the chord, whose steepest heading change is the bend angle
+        ua, ub = _unit(ang), _unit(ang + np.pi)
         p0, p3 = pa + radius[e["a"]] * ua, pb + radius[e["b"]] * ub
-        kk = np.linalg.norm(p3 - p0) / 3.0
-        center = resample_polyline(cubic_bezier(p0, p0 + kk * ua, p3 + kk * ub, p3), config.sample_spacing_m)
+        chord = p3 - p0
+        length = float(np.linalg.norm(chord))
+        amp = length * np.tan(e["bend"]) / np.pi
+        u = np.linspace(0.0, 1.0, 400)[:, None]
+        raw = p0 + u * chord + amp * np.sin(np.pi * u) ** 2 * (np.array([-chord[1], chord[0]]) / length)
+        center = resample_polyline(raw, config.sample_spacing_m)
         s, hdg, _ = polyline_frame(center)
         n, w = e["n"], e["w"]
         speed = speed_for[n]

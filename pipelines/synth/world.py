@@ -6,7 +6,8 @@ axle, [vx, vy, ax, ay] in the ego frame, the driving command as OpenScene comput
 further along the route centreline, lateral offset >= +2 m left, <= -2 m right; navsim-data.md 1.4), the
 route `roadblock_ids` (roadblocks and roadblock connectors in driving order, the same in every frame),
 `traffic_lights` (connector fid, is_red) of lit junctions near the ego, annotations in the ego frame with
-stable track tokens, camera entries for all 8 cameras and the LiDAR path (and, optionally, the sweep).
+stable track tokens, camera entries for all 8 cameras and the LiDAR path (and, optionally, the sweep and
+the camera images: `camera_images`, rendered by camera.py).
 Units: metres, seconds, radians; timestamps in integer microseconds, 500,000 apart.
 """
 from __future__ import annotations
@@ -52,7 +53,8 @@ class WorldConfig:
     roadside_static_objects: int = 4
     blocked_lane_probability: float = 0.2
     #: share of logs that start on a two-way single-lane road with a broken-down car or a work zone ahead
-    #: and a gap in the oncoming traffic (the expert overtakes through the oncoming lane)
+    #: and a gap in the oncoming traffic (the expert passes it within its lane when the car is pulled over
+    #: far enough, else through the oncoming lane)
     overtake_scenario_probability: float = 0.15
     max_bicycles: int = 3
     #: other vehicles' and bicycles' lateral wander about their path (see `traffic.draw_wander`), metres
@@ -153,8 +155,11 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     for _ in range(int(rng.integers(0, cfg.max_bicycles + 1)) if edge else 0):
         ln = edge[int(rng.integers(len(edge)))]
         s = float(rng.uniform(2.0, ln.length - 5.0))
-        path = LanePath(net, random_lane_walk(net, ln.fid, 300.0, rng, blocked, avoid_turns=("left",))).arrays()
+        walk = random_lane_walk(net, ln.fid, 300.0, rng, blocked, avoid_turns=("left",))
         v = float(rng.uniform(*cfg.bicycle_speed_mps))
+        if any(net.lanes[f].turn == "left" for f in walk):
+            continue  # a bicycle at the road edge would turn left across the lanes: none rides there
+        path = LanePath(net, walk).arrays()
         agents.append(Agent(ident, "bicycle", np.array([1.8, 0.6, 1.7]), path=path, s=s, v=v, v0=v,
                             lateral_m=-(0.5 * ln.width_m + 0.8)))
         ident += 1
@@ -262,7 +267,7 @@ def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
             "yaw": np.array([p[2] for p in poses]), "size": np.array([a.size for a in act]).reshape(-1, 3),
             "vxy": np.array([[a.vx, a.vy] for a in act]).reshape(-1, 2),
             "static": np.array([a.path is None and a.walk is None for a in act], dtype=bool),
-            "is_ped": np.array([a.name == "pedestrian" for a in act], dtype=bool),
+            "is_vru": np.array([a.name in ("pedestrian", "bicycle") for a in act], dtype=bool),
             "ident": np.array([a.ident for a in act], dtype=np.int64),
             "name": np.array([a.name for a in act], dtype=object)}
 
