@@ -1,6 +1,7 @@
 """Shared pytest fixtures."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -17,3 +18,15 @@ def fixture_root() -> Path:
     if not (FIXTURE_ROOT / "maps").is_dir():
         pytest.fail(f"{FIXTURE_ROOT} is missing: it is part of the repository (restore it with git checkout)")
     return FIXTURE_ROOT
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _cache_root(tmp_path_factory):
+    """Commands keep shared caches (the metric cache) under $CDDRIVE_CACHE_ROOT: tests use a temporary one."""
+    old = os.environ.get("CDDRIVE_CACHE_ROOT")
+    os.environ["CDDRIVE_CACHE_ROOT"] = str(tmp_path_factory.mktemp("cddrive_cache"))
+    yield
+    if old is None:
+        os.environ.pop("CDDRIVE_CACHE_ROOT", None)
+    else:
+        os.environ["CDDRIVE_CACHE_ROOT"] = old

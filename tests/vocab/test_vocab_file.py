@@ -23,11 +23,20 @@ def test_round_trip_with_manifest(tmp_path):
 
 
 def test_wote_file_without_manifest(tmp_path):
-    poses = np.random.default_rng(1).normal(size=(256, 8, 3))
-    np.save(tmp_path / "trajectory_anchors_256.npy", poses)  # float64, as np.save of cluster_centers_ gives
+    poses = np.random.default_rng(1).normal(size=(256, 8, 3)).astype(np.float32)  # WoTE's anchors are float32
+    np.save(tmp_path / "trajectory_anchors_256.npy", poses)
     v = load_vocabulary(tmp_path / "trajectory_anchors_256.npy")
     assert v.poses.shape == (256, 8, 3) and v.poses.dtype == np.float32 and v.interval_s == 0.5
-    assert v.heading_source == "file"
+    assert v.heading_source == "file" and np.array_equal(v.poses, poses)
+
+
+def test_a_float64_file_keeps_its_poses(tmp_path):
+    poses = np.random.default_rng(1).normal(size=(16, 8, 3))  # as np.save of cluster_centers_ gives
+    np.save(tmp_path / "anchors64.npy", poses)
+    v = load_vocabulary(tmp_path / "anchors64.npy")
+    assert v.poses.dtype == np.float64 and np.array_equal(v.poses, poses)  # not rounded through float32
+    np.save(tmp_path / "xy64.npy", poses[..., :2])
+    assert load_vocabulary(tmp_path / "xy64.npy").poses.dtype == np.float64
 
 
 def test_diffusiondrive_xy_file_gets_travel_headings(tmp_path):
@@ -37,7 +46,7 @@ def test_diffusiondrive_xy_file_gets_travel_headings(tmp_path):
     stopped = np.zeros((8, 2))
     np.save(tmp_path / "kmeans_navsim_traj_20.npy", np.stack([straight, left, stopped]).astype(np.float32))
     v = load_vocabulary(tmp_path / "kmeans_navsim_traj_20.npy")
-    assert v.poses.shape == (3, 8, 3) and v.heading_source == "derived_from_xy"
+    assert v.poses.shape == (3, 8, 3) and v.heading_source == "derived_from_xy" and v.poses.dtype == np.float32
     assert np.allclose(v.poses[0, :, 2], 0) and np.allclose(v.poses[2, :, 2], 0)
     assert (np.diff(v.poses[1, :, 2]) > 0).all() and v.poses[1, 0, 2] > 0
 
@@ -66,4 +75,23 @@ def test_bad_files(tmp_path):
                     VocabularyManifest(source="s", K=4, num_poses=8, interval_s=0.5))
     np.save(tmp_path / "v.npy", np.zeros((5, 8, 3)))  # the array no longer matches its manifest
     with pytest.raises(DataFormatError, match="K=4"):
+        load_vocabulary(tmp_path / "v.npy")
+
+
+def test_an_unrelated_json_beside_a_plain_npy_is_ignored(tmp_path, caplog):
+    np.save(tmp_path / "candidates.npy", np.zeros((3, 8, 3)))
+    (tmp_path / "candidates.json").write_text(json.dumps({"names": ["a", "b", "c"]}))
+    with caplog.at_level("DEBUG", logger="vocab.vocabulary"):
+        v = load_vocabulary(tmp_path / "candidates.npy", interval_s=0.25)
+    assert v.K == 3 and v.interval_s == 0.25 and v.manifest.source == "external file candidates.npy"
+    assert "does not declare schema" in caplog.text
+    (tmp_path / "candidates.json").write_text("not json at all")
+    assert load_vocabulary(tmp_path / "candidates.npy").interval_s == 0.5
+    ours = json.loads(save_vocabulary(tmp_path / "v.npy", np.zeros((3, 8, 3)),
+                                      VocabularyManifest(source="s", K=3, num_poses=8, interval_s=0.25))[1].read_text())
+    assert ours["schema"] == "cddrive.vocabulary" and ours["schema_version"] == 1
+    broken = dict(ours)
+    del broken["sampling"]
+    (tmp_path / "v.json").write_text(json.dumps(broken))  # declares the schema, so it must be right
+    with pytest.raises(DataFormatError, match="lacks or mistypes"):
         load_vocabulary(tmp_path / "v.npy")
