@@ -1,7 +1,7 @@
 """Measurement: how well the synthetic world's expert ego scores on NAVSIM's metrics (v1 PDMS, v2 EPDMS).
 
-Per seed: generates a small world (`cddrive synth`, no LiDAR, no cameras), extracts the expert
-trajectories (`cddrive extract`), builds the metric caches through `cddrive score` (v1 and v2), then
+Per seed: generates a small world (`cddrive synth`, no LiDAR, no cameras, every log in synth_train), extracts
+the expert trajectories (`cddrive extract`), builds the metric caches through `cddrive score` (v1 and v2), then
 re-scores every scene with the human penalty filter OFF (the expert is the human here, so the filter
 would hide its failures) and, for v2, the two-frame extended comfort chained over consecutive frames of
 each log (the simulated plan of the frame 0.5 s earlier). Prints the mean sub-scores per seed and over all
@@ -44,8 +44,10 @@ def _run(args: list[str]) -> None:
 def build(d: Path, logs: int, frames: int, seed: int, workers: int) -> None:
     """World, expert trajectories and the v1/v2 metric caches under `d`."""
     root = d / "root"
-    _run(["synth", "--out", str(root), "--logs", str(logs), "--frames-per-log", str(frames), "--no-lidar",
-          "--cameras", "none", "--no-nav-splits", "--seed", str(seed), "--workers", str(workers)])
+    (d / "synth.toml").write_text("[synth]\ntest_fraction = 0.0\n")  # every log in synth_train: all are scored
+    _run(["synth", "--out", str(root), "--config", str(d / "synth.toml"), "--logs", str(logs), "--frames-per-log",
+          str(frames), "--no-lidar", "--cameras", "none", "--no-nav-splits", "--seed", str(seed), "--workers",
+          str(workers)])
     _run(["extract", "--split", "synth_train", "--data-root", str(root), "--out", str(d / "x.parquet"),
           "--workers", str(workers)])
     t = pq.read_table(d / "x.parquet")
