@@ -155,7 +155,7 @@ def main() -> None:
             t0[r["log"]] = min(t0.get(r["log"], r["ts"]), r["ts"])
         print(f"seed {seed}: failing frames per sub-score (v2; log, current frame index)")
         for k in sorted(set(rows[0]) - {"token", "log", "ts", "score", "progress_m", "ego_progress",
-                                         "multiplicative_metrics_prod"} if rows else ()):
+                                         "multiplicative_metrics_prod", "unstable"} if rows else ()):
             bad = [(r["log"].split("_")[-3], (r["ts"] - t0[r["log"]]) // 500_000 + 3) for r in rows
                    if r.get(k) == r.get(k) and r.get(k, 1.0) < 1.0]
             print(f"  {k}: {len(bad)} {bad[:12]}")

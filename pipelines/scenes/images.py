@@ -1,4 +1,5 @@
-"""Camera images (OpenScene `<log>/CAM_*/<token>.jpg`): JPEG encode, atomic write and read.
+"""Camera images (OpenScene `<log>/CAM_*/<token>.jpg`): JPEG encode and atomic write (the feature stage
+reads them back as NAVSIM does).
 
 nuPlan's cameras are 1920 x 1080 RGB JPEGs (navsim-data.md 1.3); NAVSIM loads them with
 `Image.open(path)` into an (H, W, 3) uint8 array. Pillow (a runtime dependency) does the coding.
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.core.atomic import write_bytes_atomic
-from pipelines.core.errors import DataFormatError, MissingDataError
+from pipelines.core.errors import DataFormatError
 
 
 def encode_jpeg(image, quality: int = 85) -> bytes:
@@ -38,23 +39,3 @@ def write_jpeg(path: str | Path, image, quality: int = 85, *, fsync: bool = True
     `pipelines.core.atomic.atomic_path`)."""
     return write_bytes_atomic(path, encode_jpeg(image, quality), fsync=fsync)
 
-
-def read_jpeg(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB array of an image file (as NAVSIM loads camera images).
-
-    Raises:
-        MissingDataError: the file does not exist.
-        DataFormatError: the file is not a readable image.
-    """
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"camera image {path} does not exist",
-                               fix="generate the world with cameras (cddrive synth --cameras front|all) "
-                                   "or point --data-root at a tree with sensor_blobs")
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (UnidentifiedImageError, OSError) as exc:
-        raise DataFormatError(f"{path} is not a readable image ({exc})", expected="a JPEG file") from exc

@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 import shapely
 import yaml
+from PIL import Image
 
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
@@ -18,7 +19,6 @@ from pipelines.scenes.filters import resolve_split, scene_windows
 from pipelines.scenes.logs import list_logs, read_log
 from pipelines.scenes.maps import load_map
 from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
-from pipelines.scenes.images import read_jpeg
 from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
@@ -82,7 +82,8 @@ def test_frames_have_every_key(world):
         for name, c in f.cameras.items():  # default --cameras front: CAM_L0, CAM_F0, CAM_R0 are rendered
             assert (world / "sensor_blobs" / "synth" / c.data_path).is_file() == (name in FRONT_CAMERAS)
             assert c.data_path == f"{log.name}/{name}/{f.token}.jpg" and not c.distortion.any()
-    image = read_jpeg(world / "sensor_blobs" / "synth" / log.frames[0].cameras["CAM_F0"].data_path)
+    with Image.open(world / "sensor_blobs" / "synth" / log.frames[0].cameras["CAM_F0"].data_path) as im:
+        image = np.asarray(im)  # as NAVSIM reads camera images
     assert image.shape == (1080, 1920, 3) and image.dtype == np.uint8
 
 
