@@ -8,7 +8,8 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from pipelines.core.config import read_toml
-from pipelines.train.config import resolve_train_config
+from pipelines.core.errors import ConfigError
+from pipelines.train.config import resolve_train_config, split_paths
 from pipelines.train.data import load_feature_data
 from pipelines.train.loop import train
 from pipelines.train.presets import preset as preset_overrides
@@ -66,7 +67,8 @@ def _vocabulary(features: Path | None, vocab: Path | None):
 @app.command("train")
 @handle_errors
 def train_cmd(
-    out_dir: Path = typer.Option(..., "--out", help="Run directory (last.pt, config.json, metrics.*, loss_curves.png)."),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="Run directory (last.pt, config.json, metrics.*, "
+                                                               "loss_curves.png) [the TOML's [train] out]."),
     features: Optional[Path] = typer.Option(None, "--features", help="Training feature store (`cddrive cache-features`)."),
     val_features: Optional[Path] = typer.Option(None, "--val-features", help="Validation feature store (held-out split)."),
     vocab: Optional[Path] = typer.Option(None, "--vocab", help="Vocabulary .npy of the store [the one its manifest names]."),
@@ -87,7 +89,13 @@ def train_cmd(
     toy_scenes: Optional[int] = typer.Option(None, "--toy-scenes", help="Train on N scenes of the built-in toy task instead of a store (smoke test)."),
 ) -> None:
     """Train a planner; checkpoints every epoch (atomic), Ctrl-C writes a resumable one."""
-    toml = read_toml(config).get("train", {}) if config else {}
+    files, toml = split_paths(read_toml(config).get("train", {}) if config else {})
+    out_dir = out_dir or (Path(files["out"]) if "out" in files else None)
+    if out_dir is None:
+        raise ConfigError("no run directory given", fix="pass --out DIR (or set [train] out in the --config file)")
+    features = features or (Path(files["features"]) if "features" in files else None)
+    val_features = val_features or (Path(files["val_features"]) if "val_features" in files else None)
+    vocab = vocab or (Path(files["vocab"]) if "vocab" in files else None)
     name = preset or toml.get("preset") or "paper"
     cli = {"device": device, "epochs": epochs, "batch_size": batch_size, "lr": lr, "seed": seed, "num_workers": workers,
            "sim_targets": sim_targets, "metric_cache": str(metric_cache) if metric_cache else None,

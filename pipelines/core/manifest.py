@@ -7,10 +7,11 @@ reads it with `read_manifest` and `require`, which say exactly what does not mat
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from .atomic import write_json_atomic
 from .config import config_hash, config_to_dict
@@ -82,3 +83,37 @@ def read_manifest(directory_or_file: str | Path, *, stage: str | None = None, na
     if stage is not None:
         manifest.require(stage=stage, source=path)
     return manifest
+
+
+def content_key(*parts: Any) -> str:
+    """A short stable hash (16 hex) of JSON-able parts (paths and other objects as their str)."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def run_once(directory: str | Path, key: str, work: Callable[[bool], None], *, product: str | None = None,
+             marker: str = "done.json", info: dict[str, Any] | None = None) -> bool:
+    """Run `work` unless `directory` holds a finished run of the same `key` (a rerun skips finished steps).
+
+    A marker file records the key and whether the run finished; `work(resume)` is called with resume = True
+    when an unfinished run of the same key left its `product` (e.g. a checkpoint) to continue from.
+
+    Returns:
+        True when `work` ran, False when a finished run was reused.
+    """
+    directory = Path(directory)
+    path = directory / marker
+    state: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            state = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            state = {}
+    have = product is None or (directory / product).exists()
+    same = state.get("key") == key
+    if same and state.get("finished") and have:
+        return False
+    directory.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, {**(info or {}), "key": key, "finished": False})
+    work(same and have and product is not None)
+    write_json_atomic(path, {**(info or {}), "key": key, "finished": True})
+    return True

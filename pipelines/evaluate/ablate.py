@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import logging
 import subprocess
@@ -43,22 +42,28 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from pipelines.core.atomic import write_json_atomic, write_text_atomic
+from pipelines.core.manifest import content_key, run_once
 from pipelines.core.config import layer_config
 from pipelines.core.errors import CddriveError, ConfigError, DataFormatError, MissingDataError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.core.progress import NullProgress, Progress
+from pipelines.planner.checkpoint import LAST
+from pipelines.planner.config import PlannerConfig
 from pipelines.scenes.filters import Split
+from pipelines.train.checkpoint import clear_checkpoints
+from pipelines.train.config import PATH_KEYS, TrainConfig
 
 from .agents import CANDIDATE_SETS, PlannerAgent
 from .bootstrap import BootstrapConfig
 from .loop import ADE_CSV, CANDIDATES, EvalConfig, run_eval
 from .results import SceneScores, read_scores_csv
-from .sources import AgentSpec, FeatureSource, build_agent, check_planner, load_planner, resolve_device
+from .sources import (AgentSpec, FeatureSource, build_agent, check_planner, load_planner, open_feature_source,
+                      resolve_device)
 from .tables import PAPER_COLUMNS, RowInput, Table, build_table, scores_row, table_markdown, write_table
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "last.pt"
+CHECKPOINT = LAST  # what `cddrive train` writes into its run directory
 TRAIN_DONE = "ablate.done.json"
 EVAL_DONE = "eval.done.json"
 BASELINES = ("constant-velocity", "human", "pdm-closed", "vocab-oracle")
@@ -90,7 +95,9 @@ class AblateConfig:
     """The [ablate] section.
 
     benchmark: v1 (the paper's ablations) or v2; split: the evaluated split; features: its feature store;
-    seeds: training seeds of every run; train_config: the base `cddrive train` TOML; preset: default preset;
+    train_features / val_features: the training and validation stores every run trains on (a run's `train`
+    may name its own, e.g. a K = 512 vocabulary's); seeds: training seeds of every run; train_config: the base
+    `cddrive train` TOML; preset: default preset;
     launcher: command prefix for training (e.g. ["torchrun", "--nproc_per_node", "8"]; default: this Python);
     device, batch_size: evaluation; reference: the run whose unified row the paired differences compare with;
     ade: "selected" | "min"; baselines: agents evaluated once beside the runs; vocab / targets: the vocabulary
@@ -100,6 +107,8 @@ class AblateConfig:
     benchmark: str = "v1"
     split: str = "synth_test"
     features: str | None = None
+    train_features: str | None = None
+    val_features: str | None = None
     seeds: tuple[int, ...] = (0,)
     train_config: str | None = None
     preset: str = "synth-small"
@@ -188,16 +197,49 @@ def dump_toml(data: Mapping[str, Any]) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
-#: the keys of the train config's [TRAIN_SECTION] that ablate sets per run (the seam to `cddrive train`)
-TRAIN_SECTION, SEED_KEY, OUT_KEY = "train", "seed", "out"
+#: the train TOML's section and the keys ablate sets per run (the seam to `cddrive train`, which reads
+#: [train] and its [train.model] table, and takes out / features / val_features / vocab from [train] too)
+TRAIN_SECTION, MODEL_TABLE, SEED_KEY, OUT_KEY = "train", "model", "seed", "out"
+
+
+def _route(run: RunSpec) -> dict[str, Any]:
+    """A run's `train` overrides as a [train] section: TrainConfig fields and the run's files stay in [train],
+    PlannerConfig fields (e.g. hatna, refiner) go to [train.model], a `model` table merges into it.
+
+    Raises:
+        ConfigError: a key that is neither (named with the run), before anything is trained.
+    """
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} | set(PATH_KEYS)
+    model_fields = {f.name for f in dataclasses.fields(PlannerConfig)}
+    section: dict[str, Any] = {}
+    model: dict[str, Any] = {}
+    for key, value in run.train.items():
+        key = key.replace("-", "_")
+        if key == MODEL_TABLE and isinstance(value, Mapping):
+            model = _merge(model, value)
+        elif key in train_fields and key != MODEL_TABLE:
+            section[key] = value
+        elif key in model_fields:
+            model[key] = value
+        else:
+            raise ConfigError(f"run {run.name!r}: unknown train key {key!r}",
+                              expected="a `cddrive train` [train] key (TrainConfig, or out / features / "
+                                       "val_features / vocab) or a model key (PlannerConfig)")
+    unknown = sorted(set(model) - model_fields)
+    if unknown:
+        raise ConfigError(f"run {run.name!r}: unknown model keys {unknown}", expected="PlannerConfig fields")
+    if model:
+        section[MODEL_TABLE] = model
+    return section
 
 
 def train_toml(config: AblateConfig, run: RunSpec, seed: int, run_dir: Path) -> str:
     """The resolved `cddrive train` config of one run.
 
-    The base file (ablate.train_config), then the run's overrides (`train = {...}`: a scalar key goes into the
-    [train] section, a table merges into the section of its name, e.g. `train = { hatna = false }` or
-    `train = { model = { refiner = "regression" } }`), then [train] seed and out (the run directory).
+    The base file (ablate.train_config), then [train] features / val_features of the ablation, then the
+    run's overrides (`train = {...}`, routed by `_route`: e.g. `train = { hatna = false }` sets
+    [train.model] hatna, `train = { epochs = 5 }` [train] epochs), then [train] seed and out (the run
+    directory, where `cddrive train` writes last.pt).
     """
     base: dict = {}
     if config.train_config:
@@ -205,9 +247,10 @@ def train_toml(config: AblateConfig, run: RunSpec, seed: int, run_dir: Path) -> 
         if not path.is_file():
             raise MissingDataError(f"base train config {path} does not exist", fix="set ablate.train_config")
         base = tomllib.loads(path.read_text(encoding="utf-8"))
-    tables = {k: v for k, v in run.train.items() if isinstance(v, Mapping)}
-    scalars = {k: v for k, v in run.train.items() if not isinstance(v, Mapping)}
-    merged = _merge(_merge(base, tables), {TRAIN_SECTION: {**scalars, SEED_KEY: seed, OUT_KEY: str(run_dir)}})
+    stores = {k: v for k, v in (("features", config.train_features), ("val_features", config.val_features)) if v}
+    merged = _merge(base, {TRAIN_SECTION: stores})
+    merged = _merge(merged, {TRAIN_SECTION: _route(run)})
+    merged = _merge(merged, {TRAIN_SECTION: {SEED_KEY: seed, OUT_KEY: str(run_dir)}})
     return dump_toml(merged)
 
 
@@ -230,26 +273,25 @@ def subprocess_trainer(launcher: Sequence[str] = ()) -> Trainer:
 
 
 def ensure_trained(config: AblateConfig, run: RunSpec, seed: int, out_dir: Path, trainer: Trainer) -> tuple[Path, bool]:
-    """Train one (run, seed) unless finished with the same resolved config; returns (checkpoint, trained now)."""
+    """Train one (run, seed) unless finished with the same resolved config (resumed when interrupted; a run
+    of another config in the same directory is cleared first); returns (checkpoint, trained now)."""
     run_dir = out_dir / "runs" / run.name / f"seed{seed}"
     text = train_toml(config, run, seed, run_dir)
     preset = run.preset or config.preset
-    digest = hashlib.sha256((text + preset).encode()).hexdigest()[:16]
-    done = run_dir / TRAIN_DONE
     ckpt = run_dir / CHECKPOINT
-    if done.is_file() and json.loads(done.read_text()).get("config_sha256") == digest and ckpt.is_file():
-        return ckpt, False
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cfg_path = write_text_atomic(run_dir / "train.toml", text)
-    resume = ckpt.is_file() and (run_dir / "train.sha256").is_file() and \
-        (run_dir / "train.sha256").read_text().strip() == digest
-    write_text_atomic(run_dir / "train.sha256", digest + "\n")
-    trainer(cfg_path, preset, resume)
-    if not ckpt.is_file():
-        raise MissingDataError(f"training run {run.name} seed {seed} wrote no {CHECKPOINT} in {run_dir}",
-                               fix="check the train config's output directory ([train] out)")
-    write_json_atomic(done, {"config_sha256": digest, "run": run.name, "seed": seed, "preset": preset})
-    return ckpt, True
+
+    def work(resume: bool) -> None:
+        cfg_path = write_text_atomic(run_dir / "train.toml", text)
+        if not resume:
+            clear_checkpoints(run_dir)
+        trainer(cfg_path, preset, resume)
+        if not ckpt.is_file():
+            raise MissingDataError(f"training run {run.name} seed {seed} wrote no {CHECKPOINT} in {run_dir}",
+                                   fix="check the train config's output directory ([train] out)")
+
+    now = run_once(run_dir, content_key(text, preset), work, product=CHECKPOINT, marker=TRAIN_DONE,
+                   info={"run": run.name, "seed": seed, "preset": preset})
+    return ckpt, now
 
 
 # --------------------------------------------------------------------------------------------------
@@ -289,10 +331,8 @@ def planned_rows(config: AblateConfig) -> list[Row]:
 
 def _eval_key(row: Row, checkpoint: Path | None, config: AblateConfig) -> str:
     stamp = None if checkpoint is None else (checkpoint.stat().st_size, checkpoint.stat().st_mtime_ns)
-    blob = json.dumps([vars(row), stamp, config.benchmark, config.split, config.features, config.vocab,
-                       config.targets, config.batch_size, config.run(row.run).features if row.run else None],
-                      default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return content_key(vars(row), stamp, config.benchmark, config.split, config.features, config.vocab,
+                       config.targets, config.batch_size, config.run(row.run).features if row.run else None)
 
 
 @dataclass
@@ -319,7 +359,8 @@ def run_ablate(config: AblateConfig, split: Split, maps_root: str | Path | None,
         vocabulary: (K, n, 3) for the vocab-oracle baseline.
         cache_dir: the split's metric cache (default <out>/metric_cache_<split>_<benchmark>).
     """
-    from .sources import open_feature_source
+    for run in config.runs:  # every run's train keys are checked before the first run trains
+        _route(run)
     out_dir = Path(out_dir)
     features_loader = features_loader or open_feature_source
     trainer = trainer or subprocess_trainer(config.launcher)
@@ -356,29 +397,29 @@ def run_ablate(config: AblateConfig, split: Split, maps_root: str | Path | None,
         for seed in seeds:
             ckpt = checkpoints[(row.run, seed)] if row.run else None
             row_dir = out_dir / "evals" / row.name / (f"seed{seed}" if seed is not None else "")
-            key = _eval_key(row, ckpt, config)
-            done = row_dir / EVAL_DONE
             results[row.name].append(row_dir)
             label = f"eval {row.name}" + ("" if seed is None else f" seed {seed}")
-            if done.is_file() and json.loads(done.read_text()).get("key") == key:
-                skipped.append(label)
-                continue
-            if row.run:
-                run = config.run(row.run)
-                feats = features_of(run)
-                planner = planner_loader(str(ckpt), device)
-                check_planner(planner, config.benchmark, features_vocab=feats.vocab_sha256, source=str(ckpt))
-                kind = "ego-status-mlp" if row.run == "ego-status-mlp" else "cddrive"
-                agent = PlannerAgent(planner, kind, name=row.name, device=device, candidate_set=row.candidate_set,
-                                     num_candidates=row.num_candidates, subset_seed=seed or 0)
-            else:
-                feats = None
-                agent = build_agent(AgentSpec(agent=row.agent, targets=config.targets), config.benchmark,
-                                    vocabulary=vocabulary)
-            run_eval(split, maps_root, cache_dir, row_dir, agent, eval_cfg, features=feats, executor=executor,
-                     progress=progress, inputs={"checkpoint": None if ckpt is None else str(ckpt), "ablate_row": row.name})
-            write_json_atomic(done, {"key": key, "row": vars(row), "seed": seed})
-            evaluated.append(label)
+
+            def work(resume: bool, row=row, ckpt=ckpt, seed=seed, row_dir=row_dir) -> None:
+                if row.run:
+                    feats = features_of(config.run(row.run))
+                    planner = planner_loader(str(ckpt), device)
+                    check_planner(planner, config.benchmark, features_vocab=feats.vocab_sha256,
+                                  features_cameras=feats.has_cameras, source=str(ckpt))
+                    agent = PlannerAgent(planner, str(getattr(planner, "kind", "cddrive")), name=row.name,
+                                         device=device, candidate_set=row.candidate_set,
+                                         num_candidates=row.num_candidates, subset_seed=seed or 0)
+                else:
+                    feats = None
+                    agent = build_agent(AgentSpec(agent=row.agent, targets=config.targets), config.benchmark,
+                                        vocabulary=vocabulary)
+                run_eval(split, maps_root, cache_dir, row_dir, agent, eval_cfg, features=feats, executor=executor,
+                         progress=progress, inputs={"checkpoint": None if ckpt is None else str(ckpt),
+                                                    "ablate_row": row.name})
+
+            ran = run_once(row_dir, _eval_key(row, ckpt, config), work, marker=EVAL_DONE,
+                           info={"row": vars(row), "seed": seed})
+            (evaluated if ran else skipped).append(label)
     tables, missing = build_tables(config, results)
     paths: dict[str, Path] = {}
     tdir = out_dir / "tables"

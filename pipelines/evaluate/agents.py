@@ -11,7 +11,7 @@
   split: NAVSIM's score, human filter applied in v2): the upper bound of selecting from this vocabulary.
   Privileged (the targets are computed from the future).
 - cddrive / ego-status-mlp: a trained planner (`cddrive train`, `Planner.plan(PlannerInputs)`), with the
-  inference-time candidate-set variants of the ablations (`restrict_candidates`).
+  inference-time candidate-set variants of the ablations passed into the planner.
 
 An agent without candidates returns its one trajectory as a single candidate (PlanOutput's contract). The
 frame of every trajectory: the current ego rear axle, x forward, y left; metres, radians.
@@ -29,7 +29,8 @@ from pipelines.core.errors import ConfigError, DataFormatError, ManifestMismatch
 from pipelines.core.geometry import global_to_local
 from pipelines.features.batch import PlannerInputs
 from pipelines.pdm.context import ScoringContext, StateIndex
-from pipelines.planner.output import SOURCE_OTHER, SOURCE_REFINED, SOURCE_VOCAB, PlanOutput
+from pipelines.planner.output import SOURCE_OTHER, SOURCE_VOCAB, PlanOutput
+from pipelines.planner.planner import scene_seeds
 
 log = logging.getLogger(__name__)
 
@@ -234,79 +235,53 @@ class VocabOracleAgent:
 # --------------------------------------------------------------------------------------------------
 
 class PlannerLike(Protocol):
-    """What eval needs of a trained planner (`pipelines.planner.Planner`, issue 9).
+    """What eval needs of a trained planner (`pipelines.planner.planner.Planner`).
 
     benchmark: the targets' version its sim heads were trained on; vocab_sha256: the hash of its vocabulary
-    (as `cache-metrics` and `cache-features` record it); preset: "paper" | "synth-small" | "ego-status-mlp" ...
+    (as `cache-metrics` and `cache-features` record it); preset: "paper" | "synth-small" | "ego-status-mlp" ...;
+    kind: "cddrive" | "ego-status-mlp"; uses_camera: reads the camera input; num_anchors: K (0 without a
+    vocabulary). `plan` takes the inference-time candidate set and an anchor subset (vocabulary indices).
     """
 
     benchmark: str
     vocab_sha256: str
     preset: str
+    kind: str
+    uses_camera: bool
+    num_anchors: int
 
-    def plan(self, inputs: PlannerInputs) -> PlanOutput: ...
+    def plan(self, inputs: PlannerInputs, candidate_set: str | None = None, anchors: torch.Tensor | None = None,
+             seeds: torch.Tensor | None = None) -> PlanOutput: ...
 
 
-def candidate_mask(source: np.ndarray, anchor: np.ndarray, candidate_set: str = "unified",
-                   anchors: np.ndarray | None = None) -> np.ndarray:
-    """(C,) bool: the candidates of a set, optionally only those of some anchors.
+def anchor_subset(num_anchors: int, num_candidates: int | None, seed: int = 0) -> np.ndarray | None:
+    """The seeded subset of vocabulary indices of the "number of candidates" variant, sorted (None: all).
 
-    Args:
-        source: (C,) SOURCE_* codes; anchor: (C,) vocabulary index (-1 for none).
-        candidate_set: unified (all), vocab (the K entries) or refined (the K refined ones).
-        anchors: vocabulary indices to keep (None: all).
+    Raises:
+        ConfigError: more candidates asked for than the planner has anchors.
     """
-    if candidate_set not in CANDIDATE_SETS:
-        raise ConfigError(f"candidate set {candidate_set!r}", expected=f"one of {CANDIDATE_SETS}")
-    source = np.asarray(source)
-    keep = np.ones(source.shape, dtype=bool)
-    if candidate_set == "vocab":
-        keep &= source == SOURCE_VOCAB
-    elif candidate_set == "refined":
-        keep &= source == SOURCE_REFINED
-    if anchors is not None:
-        keep &= np.isin(np.asarray(anchor), anchors)
-    return keep
-
-
-def restrict_candidates(out: PlanOutput, keep: np.ndarray) -> PlanOutput:
-    """Keep a subset of the candidates and re-select by the decision score among them.
-
-    This is a reduction over the kept candidates only (argmax of `score`, first on ties); the scores are the
-    planner's per-candidate decision scores, so the result equals planning with that candidate set when the
-    score of a candidate does not depend on the other candidates (see the ablation notes in the README).
-
-    Args:
-        out: the planner's output over C candidates.
-        keep: (C,) bool, at least one True.
-    """
-    keep = np.asarray(keep, dtype=bool)
-    if keep.shape != (out.candidates.shape[1],):
-        raise DataFormatError(f"candidate mask of shape {keep.shape}", expected=f"({out.candidates.shape[1]},)")
-    if not keep.any():
-        raise ConfigError("the candidate-set restriction keeps no candidate",
-                          fix="choose a candidate set the planner produces (vocab needs vocabulary candidates, "
-                              "refined needs refined ones)")
-    idx = torch.as_tensor(np.nonzero(keep)[0])
-    score = out.score[:, idx]
-    selected = torch.argmax(score, dim=1)
-    cands = out.candidates[:, idx]
-    return replace(out, trajectory=cands[torch.arange(cands.shape[0]), selected], selected=selected,
-                   candidates=cands, candidate_source=out.candidate_source[idx],
-                   candidate_anchor=out.candidate_anchor[idx], sub_scores=out.sub_scores[:, idx],
-                   imitation=None if out.imitation is None else out.imitation[:, idx], score=score)
+    if num_candidates is None:
+        return None
+    if not 1 <= num_candidates <= num_anchors:
+        raise ConfigError(f"num_candidates = {num_candidates}",
+                          expected=f"1 .. {num_anchors}, the planner's number of anchors")
+    return np.sort(np.random.default_rng(seed).choice(num_anchors, num_candidates, replace=False))
 
 
 class PlannerAgent:
-    """A trained planner on feature-store inputs, optionally restricted to a candidate set / anchor subset.
+    """A trained planner on feature-store inputs, with its inference-time candidate-set variant.
+
+    The variant is passed into the planner (`plan(inputs, candidate_set=, anchors=)`), not cut from its
+    unified output: CdDrive's scorer attends across the candidates it scores, so a candidate's score depends
+    on the set it is scored in.
 
     Args:
         planner: the loaded planner.
-        kind: "cddrive" or "ego-status-mlp".
+        kind: "cddrive" or "ego-status-mlp" (must be the checkpoint's).
         name: label (default: kind plus the variant).
         device: where inputs go ("cpu", "cuda", ...).
         candidate_set: unified | vocab | refined.
-        num_candidates: keep the candidates of this many anchors (a seeded random subset), None = all.
+        num_candidates: plan with this many anchors (a seeded random subset of the vocabulary), None = all.
         subset_seed: seed of that subset.
     """
 
@@ -319,46 +294,40 @@ class PlannerAgent:
                  subset_seed: int = 0):
         if kind not in ("cddrive", "ego-status-mlp"):
             raise ConfigError(f"planner agent kind {kind!r}", expected="cddrive or ego-status-mlp")
-        preset = str(getattr(planner, "preset", ""))
-        if (kind == "ego-status-mlp") != (preset == "ego-status-mlp"):
-            raise ConfigError(f"agent {kind} given a checkpoint of preset {preset!r}",
+        have = str(getattr(planner, "kind", ""))
+        if kind != have:
+            raise ConfigError(f"agent {kind} given a checkpoint of preset {getattr(planner, 'preset', '')!r} "
+                              f"(a {have or 'unknown'} model)",
                               fix="use --agent ego-status-mlp for checkpoints of `cddrive train --preset "
                                   "ego-status-mlp` and --agent cddrive for the others")
         if candidate_set not in CANDIDATE_SETS:
             raise ConfigError(f"candidate set {candidate_set!r}", expected=f"one of {CANDIDATE_SETS}")
-        if num_candidates is not None and num_candidates < 1:
-            raise ConfigError(f"num_candidates = {num_candidates}", expected="None (all) or >= 1")
+        if kind == "ego-status-mlp" and (candidate_set != "unified" or num_candidates is not None):
+            raise ConfigError("candidate-set variants of the ego-status MLP", expected="a CdDrive checkpoint",
+                              fix="drop --candidate-set / --num-candidates for the ego-status MLP")
         self.planner, self.kind, self.device = planner, kind, device
         self.candidate_set, self.num_candidates, self.subset_seed = candidate_set, num_candidates, subset_seed
+        subset = anchor_subset(int(getattr(planner, "num_anchors", 0)), num_candidates, subset_seed)
+        self.anchors = None if subset is None else torch.as_tensor(subset, dtype=torch.int64)
         variant = "" if candidate_set == "unified" and num_candidates is None else \
             f"-{candidate_set}" + ("" if num_candidates is None else f"{num_candidates}")
         self.name = name or f"{kind}{variant}"
-        self._mask: np.ndarray | None = None
 
-    def _keep(self, out: PlanOutput) -> np.ndarray | None:
-        if self.candidate_set == "unified" and self.num_candidates is None:
-            return None
-        if self._mask is None or self._mask.shape[0] != out.candidates.shape[1]:
-            anchor = out.candidate_anchor.cpu().numpy()
-            anchors = None
-            if self.num_candidates is not None:
-                pool = np.unique(anchor[anchor >= 0])
-                if self.num_candidates > len(pool):
-                    raise ConfigError(f"num_candidates = {self.num_candidates}",
-                                      expected=f"<= {len(pool)}, the planner's number of anchors")
-                anchors = np.random.default_rng(self.subset_seed).choice(pool, self.num_candidates, replace=False)
-            self._mask = candidate_mask(out.candidate_source.cpu().numpy(), anchor, self.candidate_set, anchors)
-        return self._mask
+    @property
+    def uses_camera(self) -> bool:
+        return bool(getattr(self.planner, "uses_camera", False))
 
     def plan(self, batch: SceneBatch) -> PlanOutput:
         if batch.inputs is None:
             raise MissingDataError(f"agent {self.name} needs planner inputs (the feature store) for "
                                    f"{len(batch)} scene(s)", fix="pass --features DIR (`cddrive cache-features`)")
         with torch.no_grad():
-            out = self.planner.plan(batch.inputs.to(self.device))
-        out = _to_cpu(out)
-        keep = self._keep(out)
-        return out if keep is None else restrict_candidates(out, keep)
+            if self.kind == "ego-status-mlp":
+                out = self.planner.plan(batch.inputs.to(self.device))
+            else:  # the diffusion noise is seeded by the scene token: the same plan in any batch
+                out = self.planner.plan(batch.inputs.to(self.device), candidate_set=self.candidate_set,
+                                        anchors=self.anchors, seeds=scene_seeds(batch.tokens))
+        return _to_cpu(out)
 
 
 def _to_cpu(out: PlanOutput) -> PlanOutput:

@@ -381,7 +381,9 @@ def _load_batch(tokens: list[str], agent: Agent, store, features, failures, inva
                 if config.fail_fast:
                     raise
         tokens, contexts = ok, tuple(ctxs)
-    inputs = features.inputs(tokens) if agent.needs_features and tokens else None
+    inputs = None
+    if agent.needs_features and tokens:
+        inputs = features.inputs(tokens, cameras=bool(getattr(agent, "uses_camera", False)))
     return SceneBatch(tuple(tokens), contexts, inputs)
 
 

@@ -5,8 +5,11 @@ navsim/planning/script/config/common/agent/ (or given on the command line, see t
 This module imports navsim and nuplan-devkit at import time and is imported by nothing in cddrive: only
 NAVSIM's Hydra instantiation (`_target_: pipelines.evaluate.navsim_agent.CdDriveAgent`) and the `navsim`
 tests load it. The agent input (navsim/agents/abstract_agent.py, navsim/common/dataclasses.py AgentInput,
-main @ 0a380a9 and v1.1 alike; their AbstractAgent constructors differ and both are handled): ego statuses of the 4 history frames (ego_velocity, ego_acceleration,
-driving_command in the current ego frame), cameras and LiDAR as its sensor config asks.
+main @ 0a380a9 and v1.1 alike; their AbstractAgent constructors differ and both are handled): ego statuses of
+the 4 history frames (ego_velocity, ego_acceleration, driving_command in the current ego frame), the current
+frame's LiDAR and (for planners with an image branch) CAM_L0 / CAM_F0 / CAM_R0, turned into PlannerInputs by
+the feature store's builders (`pipelines.features.navsim_inputs`), so the planner sees the tensors
+`cddrive cache-features` stores.
 """
 from __future__ import annotations
 
@@ -18,7 +21,8 @@ from navsim.agents.abstract_agent import AbstractAgent
 from navsim.common.dataclasses import AgentInput, SensorConfig, Trajectory
 from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
-from pipelines.core.errors import ConfigError, ManifestMismatchError, MissingDataError
+from pipelines.core.errors import ConfigError, ManifestMismatchError
+from pipelines.features.navsim_inputs import planner_inputs_from_agent_input, status_from_ego_status
 
 from .agents import PlannerAgent, SceneBatch, constant_velocity_poses
 from .sources import load_planner, resolve_device
@@ -27,26 +31,6 @@ from .sources import load_planner, resolve_device
 ADAPTER_AGENTS = ("cddrive", "ego-status-mlp", "constant-velocity")
 #: TransFuser's (and our planner's) sensors: the current frame of the history (index 3 of 4)
 CURRENT_FRAME = 3
-
-
-def status_vector(agent_input: AgentInput) -> np.ndarray:
-    """(8,) float32 PlannerInputs.status of the current frame: command one-hot (4), velocity (2), acceleration (2)."""
-    ego = agent_input.ego_statuses[-1]
-    return np.concatenate([np.asarray(ego.driving_command, dtype=np.float32).reshape(4),
-                           np.asarray(ego.ego_velocity, dtype=np.float32).reshape(2),
-                           np.asarray(ego.ego_acceleration, dtype=np.float32).reshape(2)])
-
-
-def planner_inputs(agent_input: AgentInput):
-    """The planner's inputs of one AgentInput, built by the feature store's builders (issue 8), batch of one."""
-    try:
-        from pipelines.features.navsim_inputs import planner_inputs_from_agent_input
-    except ModuleNotFoundError as exc:
-        raise MissingDataError("this checkout's feature store has no AgentInput builder "
-                               "(pipelines.features.navsim_inputs, issue 8)",
-                               fix="install a cddrive whose feature store builds PlannerInputs from a NAVSIM "
-                                   "AgentInput") from exc
-    return planner_inputs_from_agent_input(agent_input)
 
 
 class CdDriveAgent(AbstractAgent):
@@ -91,17 +75,22 @@ class CdDriveAgent(AbstractAgent):
     def get_sensor_config(self) -> SensorConfig:
         if self._agent == "constant-velocity":
             return SensorConfig.build_no_sensors()
-        return SensorConfig.build_all_sensors(include=[CURRENT_FRAME])
+        if self._planner is None:
+            self.initialize()
+        cams = [CURRENT_FRAME] if self._planner.uses_camera else False
+        return SensorConfig(cam_f0=cams, cam_l0=cams, cam_l1=False, cam_l2=False, cam_r0=cams, cam_r1=False,
+                            cam_r2=False, cam_b0=False, lidar_pc=[CURRENT_FRAME])
 
     def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
         sampling = self._trajectory_sampling
         if self._agent == "constant-velocity":
-            velocity = status_vector(agent_input)[None, 4:6].astype(np.float64)
+            velocity = status_from_ego_status(agent_input.ego_statuses[-1])[None, 4:6].astype(np.float64)
             poses = constant_velocity_poses(velocity, sampling.num_poses, sampling.interval_length)[0]
             return Trajectory(poses.astype(np.float32), sampling)
         if self._planner is None:
             self.initialize()
-        out = self._planner.plan(SceneBatch(("navsim",), None, planner_inputs(agent_input)))
+        inputs = planner_inputs_from_agent_input(agent_input, cameras=self._planner.uses_camera)
+        out = self._planner.plan(SceneBatch(("navsim",), None, inputs))
         if abs(out.interval_s - sampling.interval_length) > 1e-9 or out.trajectory.shape[1] != sampling.num_poses:
             raise ManifestMismatchError(f"the planner plans {out.trajectory.shape[1]} poses every {out.interval_s} s",
                                         expected=f"NAVSIM's sampling: {sampling.num_poses} every "

@@ -1,15 +1,14 @@
 """Where the agents' inputs come from: planner inputs (the feature store), planner checkpoints, PDM targets.
 
-The two seams to the stages built beside this one are here and nowhere else:
-- `open_feature_source(DIR)`: the feature store of `cddrive cache-features` (issue 8) as a `FeatureSource`
-  (tokens it holds, the vocabulary hash it was built with, `PlannerInputs` for a list of tokens);
-- `load_planner(CHECKPOINT)`: `pipelines.planner.Planner.load` (issue 9), whose object carries the
-  benchmark version its sim heads were trained for, its vocabulary hash and its preset.
-Both are imported lazily, so everything else (baselines, scoring, tables) works without them.
+- `open_feature_source(DIR)`: the feature store of `cddrive cache-features` as a `FeatureSource` (the
+  tokens it holds, the vocabulary hash and targets' version it was built with, whether it has cameras, and
+  `PlannerInputs` for a list of tokens, read without decoding the training targets);
+- `load_planner(CHECKPOINT)`: `pipelines.planner.planner.Planner.load`, whose object carries the benchmark
+  version its sim heads were trained for, its vocabulary hash, its preset and kind;
+- `check_planner`: a planner against the evaluation (version, vocabulary, camera input) before any work.
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Protocol, Sequence
@@ -22,7 +21,9 @@ import torch
 from pipelines.core.errors import ConfigError, DataFormatError, ManifestMismatchError, MissingDataError
 from pipelines.core.manifest import read_manifest
 from pipelines.features.batch import PlannerInputs
+from pipelines.features.dataset import FeatureDataset
 from pipelines.pdm.stages import TARGETS_DIR, TARGETS_STAGE, vocabulary_hash
+from pipelines.planner.planner import Planner
 
 from .agents import (AGENT_NAMES, Agent, ConstantVelocityAgent, HumanAgent, OracleTargets, PDMClosedAgent,
                      PlannerAgent, PlannerLike, VocabOracleAgent)
@@ -32,14 +33,16 @@ from .results import CSV_COLUMNS
 class FeatureSource(Protocol):
     """Planner inputs by token.
 
-    vocab_sha256: hash of the vocabulary the store was built with (None when it records none).
+    vocab_sha256: hash of the vocabulary the store was built with (None when it records none);
+    has_cameras: whether it holds the camera input.
     """
 
     vocab_sha256: str | None
+    has_cameras: bool
 
     def tokens(self) -> Sequence[str]: ...
 
-    def inputs(self, tokens: Sequence[str]) -> PlannerInputs: ...
+    def inputs(self, tokens: Sequence[str], cameras: bool | None = None) -> PlannerInputs: ...
 
 
 @dataclass(frozen=True)
@@ -64,67 +67,95 @@ class InMemoryFeatures:
             raise DataFormatError(f"{len(tokens)} tokens for {inputs.batch_size} input rows")
         return cls({t: i for i, t in enumerate(tokens)}, inputs.lidar, inputs.status, inputs.camera, vocab_sha256)
 
+    @property
+    def has_cameras(self) -> bool:
+        return self.camera is not None
+
     def tokens(self) -> Sequence[str]:
         return list(self.token_index)
 
-    def inputs(self, tokens: Sequence[str]) -> PlannerInputs:
+    def inputs(self, tokens: Sequence[str], cameras: bool | None = None) -> PlannerInputs:
         missing = [t for t in tokens if t not in self.token_index]
         if missing:
             raise MissingDataError(f"no planner inputs for scene(s) {missing[:3]}",
                                    fix="run `cddrive cache-features` on the evaluated split")
         idx = torch.as_tensor([self.token_index[t] for t in tokens])
-        return PlannerInputs(None if self.camera is None else self.camera[idx], self.lidar[idx], self.status[idx])
+        camera = None if self.camera is None or cameras is False else self.camera[idx]
+        return PlannerInputs(camera, self.lidar[idx], self.status[idx])
+
+
+class StoreFeatures:
+    """A `cddrive cache-features` store as a FeatureSource (pipelines.features.dataset.FeatureDataset).
+
+    Attributes:
+        path: the store; vocab_sha256, benchmark (the targets' version), has_cameras: from its manifest.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.dataset = FeatureDataset(self.path, cameras=False)
+        dims = self.dataset.manifest.dims
+        self.vocab_sha256: str | None = dims.get("vocab_sha256")
+        self.benchmark: str | None = dims.get("benchmark")
+        self.has_cameras = self.dataset.has_cameras
+        self._row = {t: i for i, t in enumerate(self.dataset.tokens)}
+
+    def tokens(self) -> Sequence[str]:
+        return self.dataset.tokens
+
+    def inputs(self, tokens: Sequence[str], cameras: bool | None = None) -> PlannerInputs:
+        """(B,) tokens -> PlannerInputs; cameras: decode the camera input (None: when the store has it)."""
+        missing = [t for t in tokens if t not in self._row]
+        if missing:
+            raise MissingDataError(f"no planner inputs for scene(s) {missing[:3]} in {self.path}",
+                                   fix="run `cddrive cache-features` on the evaluated split")
+        return self.dataset.inputs([self._row[t] for t in tokens], self.has_cameras if cameras is None else cameras)
 
 
 def open_feature_source(path: str | Path) -> FeatureSource:
     """The feature store of `cddrive cache-features` at `path` as a FeatureSource.
 
     Raises:
-        MissingDataError: no store there, or this checkout has no feature store (issue 8) yet.
+        MissingDataError: no store there; ManifestMismatchError: a store of another format.
     """
     path = Path(path)
     if not path.exists():
         raise MissingDataError(f"no feature store at {path}",
                                fix="run `cddrive cache-features --split <the evaluated split> --out DIR` and pass "
                                    "--features DIR")
-    try:
-        store = importlib.import_module("pipelines.features.store")
-    except ModuleNotFoundError as exc:
-        raise MissingDataError("this checkout has no feature store (`cddrive cache-features`, issue 8)",
-                               fix="install a cddrive with the feature store to evaluate trained planners") from exc
-    return store.open_feature_source(path)
+    return StoreFeatures(path)
 
 
 def load_planner(checkpoint: str | Path, device: str = "cpu") -> PlannerLike:
-    """`Planner.load(checkpoint)` moved to `device` (lazy import of pipelines.planner).
+    """`Planner.load(checkpoint)` on `device` (a run directory means its last.pt).
 
     Raises:
-        MissingDataError: no checkpoint there, or this checkout has no planner (issue 9) yet.
+        MissingDataError: no checkpoint there; DataFormatError: a corrupt or foreign file.
     """
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise MissingDataError(f"no checkpoint at {checkpoint}",
-                               fix="pass the last.pt of a `cddrive train` run directory")
-    try:
-        module = importlib.import_module("pipelines.planner.planner")
-    except ModuleNotFoundError as exc:
-        raise MissingDataError("this checkout has no trained planner (`cddrive train`, issue 9)",
-                               fix="install a cddrive with the planner to evaluate checkpoints") from exc
-    planner = module.Planner.load(checkpoint)
-    return planner.to(device) if hasattr(planner, "to") else planner
+    return Planner.load(checkpoint, device)
 
 
 def check_planner(planner: PlannerLike, benchmark: str, *, features_vocab: str | None = None,
-                  vocab_hash: str | None = None, source: str = "checkpoint") -> None:
-    """Refuse a planner trained for another benchmark version or vocabulary than the evaluation's.
+                  vocab_hash: str | None = None, features_cameras: bool | None = None,
+                  source: str = "checkpoint") -> None:
+    """Refuse a planner that does not fit the evaluation: sim heads trained for another benchmark version,
+    another vocabulary than the feature store's (or --vocab), an image branch without camera features.
+    The ego-status MLP has neither sim heads nor a vocabulary: only its inputs are checked.
 
     Args:
         benchmark: the evaluation's version.
         features_vocab: vocabulary hash of the feature store it will read.
         vocab_hash: hash of a vocabulary the evaluation is told to use (e.g. --vocab), if any.
+        features_cameras: whether that store holds camera inputs.
     Raises:
         ManifestMismatchError: naming what differs and how to fix it.
     """
+    if getattr(planner, "uses_camera", False) and features_cameras is False:
+        raise ManifestMismatchError(f"{source} has an image branch but the feature store holds no camera input",
+                                    expected="features cached with cameras (`cddrive cache-features --cameras on`)",
+                                    fix="cache the split's features with cameras, or evaluate a LiDAR-only planner")
+    if getattr(planner, "kind", "cddrive") == "ego-status-mlp":
+        return
     have = getattr(planner, "benchmark", None)
     if have != benchmark:
         raise ManifestMismatchError(
@@ -258,7 +289,10 @@ def build_agent(spec: AgentSpec, benchmark: str, *, vocabulary: np.ndarray | Non
         device = resolve_device(spec.device)
         planner = (planner_loader or load_planner)(spec.checkpoint, device)
         check_planner(planner, benchmark, features_vocab=None if features is None else features.vocab_sha256,
-                      vocab_hash=None if vocabulary is None else vocabulary_hash(vocabulary), source=spec.checkpoint)
+                      vocab_hash=None if vocabulary is None else vocabulary_hash(vocabulary),
+                      features_cameras=None if features is None else features.has_cameras, source=spec.checkpoint)
+        if spec.agent is None:  # --checkpoint alone: the checkpoint's own kind
+            kind = str(getattr(planner, "kind", kind))
         return PlannerAgent(planner, kind, name=spec.name, device=device, candidate_set=spec.candidate_set,
                             num_candidates=spec.num_candidates, subset_seed=spec.subset_seed)
     if spec.checkpoint:

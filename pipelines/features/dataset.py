@@ -149,6 +149,28 @@ class FeatureDataset(torch.utils.data.Dataset):
             agent_valid=rd.fixed("agent_valid", r),
         )
 
+    def inputs(self, indices: Sequence[int], cameras: bool | None = None) -> PlannerInputs:
+        """The planner inputs of some scenes only (no target cells decoded): what evaluation reads.
+
+        Args:
+            indices: (B,) dataset indices; cameras: decode the camera input (None: as `load_cameras`).
+        """
+        cameras = self.load_cameras if cameras is None else bool(cameras)
+        if cameras and not self.has_cameras:
+            raise MissingDataError(f"feature store {self.store_dir} was built without cameras",
+                                   fix="rebuild it with --cameras on, or use a LiDAR-only planner")
+        lidar, camera, status = [], [], []
+        for i in indices:
+            s, r = (int(v) for v in self._index[i])
+            rd = self._reader(s)
+            lidar.append(rd.cell("lidar", r, self.lidar_shape, np.uint8))
+            status.append(rd.fixed("status", r))
+            if cameras:
+                camera.append(self._camera(rd, r))
+        return planner_inputs(torch.from_numpy(np.stack(lidar))[:, None],
+                              torch.from_numpy(np.stack(camera)) if cameras else None,
+                              torch.from_numpy(np.stack(status)), self.hist_max_per_pixel)
+
     def _camera(self, rd: ShardReader, r: int) -> np.ndarray:
         if self.camera_format == "jpeg":
             import io
@@ -197,17 +219,29 @@ class CompactBatch:
         def mv(t: torch.Tensor) -> torch.Tensor:
             return t if device is None else t.to(device, non_blocking=non_blocking)
 
-        lidar = mv(self.lidar).to(torch.float32).div_(float(self.hist_max_per_pixel))
-        camera = None
-        if self.camera is not None:
-            camera = mv(self.camera).permute(0, 3, 1, 2).to(torch.float32).div_(255.0).contiguous()
-        inputs = PlannerInputs(camera=camera, lidar=lidar, status=mv(self.status))
+        inputs = planner_inputs(mv(self.lidar), None if self.camera is None else mv(self.camera), mv(self.status),
+                                self.hist_max_per_pixel)
         targets = PlannerTargets(
             trajectory=mv(self.trajectory).to(torch.float32), pdm=mv(self.pdm), pdm_valid=mv(self.pdm_valid),
             bev_semantic=mv(self.bev).to(torch.int64), future_bev_semantic=mv(self.future_bev).to(torch.int64),
             future_anchor=mv(self.future_anchor), agent_states=mv(self.agent_states),
             agent_valid=mv(self.agent_valid))
         return FeatureBatch(self.tokens, inputs, targets)
+
+
+def planner_inputs(lidar: torch.Tensor, camera: torch.Tensor | None, status: torch.Tensor,
+                   hist_max_per_pixel: int = 5) -> PlannerInputs:
+    """Stored tensors -> the planner contract's inputs (on their device): LiDAR counts / hist_max -> float32
+    (NAVSIM's values exactly), camera / 255 -> float32 channels first (torchvision's ToTensor).
+
+    Args:
+        lidar: (B, 1, 256, 256) uint8 counts; camera: (B, 256, 1024, 3) uint8 RGB or None; status: (B, 8).
+    """
+    camera_t = None
+    if camera is not None:
+        camera_t = camera.permute(0, 3, 1, 2).to(torch.float32).div_(255.0).contiguous()
+    return PlannerInputs(camera=camera_t, lidar=lidar.to(torch.float32).div_(float(hist_max_per_pixel)),
+                         status=status.to(torch.float32))
 
 
 def collate_compact(samples: Sequence[FeatureSample], hist_max_per_pixel: int = 5) -> CompactBatch:

@@ -88,11 +88,15 @@ class CdDrive(nn.Module):
 
     def forward(self, inputs: PlannerInputs, targets: PlannerTargets | None = None,
                 refined_hook: Callable[[torch.Tensor, torch.Tensor], Any] | None = None,
-                candidate_set: str | None = None) -> ModelOutput:
+                candidate_set: str | None = None, anchors: torch.Tensor | None = None,
+                noise_seeds: torch.Tensor | None = None) -> ModelOutput:
         """Training (module.training and targets given) or test forward.
 
-        candidate_set overrides the config's ("vocab" | "refined" | "unified") at test time, so one
-        checkpoint serves the inference-time ablations.
+        candidate_set overrides the config's ("vocab" | "refined" | "unified") at test time, and anchors
+        (K',) int64 restricts the test forward to those vocabulary entries (refined from, and scored among,
+        only those: the "number of candidates" ablation), so one checkpoint serves the inference-time
+        ablations. The scorer attends across the candidates it is given, so these change the scores too.
+        noise_seeds (B,) int64 seeds the test-time diffusion noise per scene (None: the global RNG).
 
         refined_hook(refined (B, S, n, 3), anchor (B, S)) is called with the refined candidates the scorer
         will see, before the scorer runs (so online scoring overlaps the world model); its return value is
@@ -100,11 +104,17 @@ class CdDrive(nn.Module):
         """
         cfg = self.cfg
         train = self.training and targets is not None
+        if train and anchors is not None:
+            raise ValueError("an anchor subset is a test-time variant; training refines every anchor")
+        if anchors is not None:
+            anchors = anchors.to(self.vocabulary.device, torch.long)
         p = self.perception(inputs, with_semantic=targets is not None)
-        stages = self.refiner(self.vocabulary, p.dense_bev, p.agent_query, p.ego_query)
+        vocabulary = self.vocabulary if anchors is None else self.vocabulary[anchors]     # (K', n, 3)
+        stages = self.refiner(vocabulary, p.dense_bev, p.agent_query, p.ego_query, anchor_ids=anchors,
+                              noise_seeds=noise_seeds)
         refined = stages[-1].detach()
         b, k = refined.shape[:2]
-        vocab = self.vocabulary[None].expand(b, -1, -1, -1)
+        vocab = vocabulary[None].expand(b, -1, -1, -1)
         cset = candidate_set or cfg.candidate_set
         use_vocab = cset in ("vocab", "unified") or train
         use_refined = cset in ("refined", "unified")
@@ -115,13 +125,13 @@ class CdDrive(nn.Module):
             idx_r = _subset(trajectory_distance(refined, gt), cfg.scorer_train_refined,
                             [trajectory_distance(refined, gt).argmin(1)])
         else:
-            full = torch.arange(k, device=refined.device).expand(b, k)
-            idx_v = idx_r = full
-        parts, sources, anchors = [], [], []
+            idx_v = idx_r = torch.arange(k, device=refined.device).expand(b, k)
+        vocab_ids = torch.arange(k, device=refined.device) if anchors is None else anchors          # (K',)
+        parts, sources, anchor_cols = [], [], []
         if use_vocab:
             parts.append(torch.gather(vocab, 1, idx_v[..., None, None].expand(-1, -1, *vocab.shape[2:])))
             sources.append(torch.full((idx_v.shape[1],), SOURCE_VOCAB, dtype=torch.int8))
-            anchors.append(idx_v)
+            anchor_cols.append(vocab_ids[idx_v])
         hook_result = None
         if use_refined:
             sel = torch.gather(refined, 1, idx_r[..., None, None].expand(-1, -1, *refined.shape[2:]))
@@ -129,7 +139,7 @@ class CdDrive(nn.Module):
                 hook_result = refined_hook(sel, idx_r)
             parts.append(sel)
             sources.append(torch.full((idx_r.shape[1],), SOURCE_REFINED, dtype=torch.int8))
-            anchors.append(idx_r)
+            anchor_cols.append(vocab_ids[idx_r])
         cands = torch.cat(parts, dim=1)
         f, b1 = self.scorer(cands, p.tokens, p.status)
         im, sim = self.heads(f)
@@ -139,8 +149,8 @@ class CdDrive(nn.Module):
             if col is not None:
                 fb = b1[torch.arange(b, device=b1.device), col] + self.scorer.future_pos     # (B, g*g, D)
                 fut = self.perception.semantic(fb)
-        return ModelOutput(stages, cands, torch.cat(sources).to(cands.device), torch.cat(anchors, dim=1), im, sim, p,
-                           fut, hook_result)
+        return ModelOutput(stages, cands, torch.cat(sources).to(cands.device), torch.cat(anchor_cols, dim=1), im, sim,
+                           p, fut, hook_result)
 
 
 class EgoStatusMLP(nn.Module):

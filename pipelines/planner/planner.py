@@ -4,13 +4,19 @@
     out = planner.plan(batch.inputs)                             # PlanOutput (pipelines/planner/output.py)
 
 CdDrive: every candidate of the set (vocab, refined or unified; `candidate_set=` overrides the trained one
-for inference-time ablations) is scored and the argmax of the decision score S is selected. The ego-status
-MLP returns its one trajectory as a single candidate (no sub-scores).
+for inference-time ablations, `anchors=` plans with a subset of the vocabulary) is scored and the argmax of
+the decision score S is selected. The ego-status MLP returns its one trajectory as a single candidate (no
+sub-scores).
+
+What eval checks before planning (from the checkpoint): `benchmark` (the targets' version the sim heads
+learned), `vocab_sha256` (the hash `cache-metrics` / `cache-features` record), `preset`, `kind`
+("cddrive" | "ego-status-mlp"), `uses_camera`, `num_anchors` (K).
 """
 from __future__ import annotations
 
-from dataclasses import replace
+import hashlib
 from pathlib import Path
+from typing import Sequence
 
 import torch
 
@@ -21,6 +27,9 @@ from .config import PlannerConfig
 from .model import CdDrive, ModelOutput, build_model
 from .output import SOURCE_OTHER, PlanOutput
 from .scorer import decision_score
+
+#: Planner.kind of each model kind (the agent names of `cddrive eval`)
+AGENT_KINDS = {"cddrive": "cddrive", "ego_status_mlp": "ego-status-mlp"}
 
 
 def select(out: ModelOutput, cfg: PlannerConfig, decision: str | None = None) -> PlanOutput:
@@ -35,16 +44,32 @@ def select(out: ModelOutput, cfg: PlannerConfig, decision: str | None = None) ->
                       out.imitation_logits.float().softmax(-1), score, cfg.interval_s)
 
 
+def scene_seeds(tokens: Sequence[str]) -> torch.Tensor:
+    """(B,) int64 noise seeds of scenes from their tokens (the first 7 bytes of sha256(token))."""
+    return torch.tensor([int.from_bytes(hashlib.sha256(t.encode()).digest()[:7], "big") for t in tokens],
+                        dtype=torch.int64)
+
+
 class Planner:
-    """A trained model in eval mode on one device."""
+    """A trained model in eval mode on one device.
+
+    Attributes:
+        benchmark: "v1" | "v2" (None for a model built without a checkpoint); vocab_sha256: 16 hex digits;
+        preset: the preset the run started from; kind: "cddrive" | "ego-status-mlp".
+    """
 
     def __init__(self, model: torch.nn.Module, cfg: PlannerConfig, checkpoint: dict | None = None,
                  device: torch.device | str = "cpu"):
         self.model = model.to(device).eval()
         self.cfg = cfg
         self.device = torch.device(device)
-        self.checkpoint_info = {k: v for k, v in (checkpoint or {}).items()
-                                if k in ("path", "position", "config_hash", "data")}
+        checkpoint = checkpoint or {}
+        self.checkpoint_info = {k: v for k, v in checkpoint.items() if k in ("path", "position", "config_hash", "data")}
+        data = checkpoint.get("data", {})
+        self.benchmark: str | None = data.get("benchmark")
+        self.vocab_sha256: str | None = data.get("vocabulary")
+        self.preset: str = str(checkpoint.get("config", {}).get("preset", ""))
+        self.kind: str = AGENT_KINDS[cfg.kind]
 
     @classmethod
     def load(cls, checkpoint: str | Path, device: torch.device | str = "cpu") -> "Planner":
@@ -60,16 +85,44 @@ class Planner:
         model.load_state_dict(ckpt["state"]["model"])
         return cls(model, cfg, ckpt, device)
 
+    def to(self, device: torch.device | str) -> "Planner":
+        self.model.to(device)
+        self.device = torch.device(device)
+        return self
+
     @property
     def metric_names(self) -> tuple[str, ...]:
-        return self.cfg.metric_names
+        return self.cfg.metric_names if self.kind == "cddrive" else ()
+
+    @property
+    def uses_camera(self) -> bool:
+        return self.kind == "cddrive" and self.cfg.use_camera
+
+    @property
+    def num_anchors(self) -> int:
+        """K, the vocabulary entries a CdDrive planner refines (0 for the ego-status MLP)."""
+        return self.cfg.vocab_size if self.kind == "cddrive" else 0
 
     @torch.no_grad()
-    def plan(self, inputs: PlannerInputs, candidate_set: str | None = None, decision: str | None = None) -> PlanOutput:
-        """Plan a batch: inputs (B, ...) -> PlanOutput with the selected (B, n, 3) and every candidate."""
+    def plan(self, inputs: PlannerInputs, candidate_set: str | None = None, decision: str | None = None,
+             anchors: torch.Tensor | None = None, seeds: torch.Tensor | None = None) -> PlanOutput:
+        """Plan a batch: inputs (B, ...) -> PlanOutput with the selected (B, n, 3) and every candidate.
+
+        Deterministic: the diffusion noise of scene i is drawn from a generator seeded with seeds[i] (default
+        0 for every scene), so a scene's plan does not depend on the batch it is in.
+
+        Args:
+            candidate_set: vocab | refined | unified (None: the trained one).
+            decision: the decision rule (None: the trained one).
+            anchors: (K',) vocabulary indices to plan with (None: all K).
+            seeds: (B,) int64 per-scene noise seeds (e.g. `scene_seeds(tokens)`).
+        """
         inputs = inputs.to(self.device)
         if isinstance(self.model, CdDrive):
-            return select(self.model(inputs, candidate_set=candidate_set), self.cfg, decision)
+            if seeds is None:
+                seeds = torch.zeros(inputs.batch_size, dtype=torch.int64)
+            out = self.model(inputs, candidate_set=candidate_set, anchors=anchors, noise_seeds=seeds)
+            return select(out, self.cfg, decision)
         traj = self.model(inputs).float()
         b = traj.shape[0]
         z = torch.zeros(b, 1, device=traj.device)

@@ -134,17 +134,32 @@ class Refiner(nn.Module):
     def denorm(self, z: torch.Tensor) -> torch.Tensor:
         return (z + 1) / 2 * self.norm_span + self.norm_lo
 
-    def noise(self, shape, device, dtype, generator: torch.Generator | None = None) -> torch.Tensor:
-        eps = torch.randn(shape, device=device, dtype=dtype, generator=generator)
+    def noise(self, shape, device, dtype, seeds: torch.Tensor | None = None,
+              anchor_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """HATNA(eps) of shape (B, K, n, 2); eps from the global RNG, or with `seeds` (B,) one generator per
+        scene drawing the (K_vocab, n, 2) noise of every vocabulary entry (then taken at `anchor_ids`), so a
+        scene's noise does not depend on the batch it is planned in nor on the anchor subset."""
+        if seeds is None:
+            eps = torch.randn(shape, device=device, dtype=dtype)
+        else:
+            full = (self.cfg.vocab_size, *shape[2:])
+            eps = torch.stack([torch.randn(full, generator=torch.Generator().manual_seed(int(s)))
+                               for s in seeds.tolist()])                               # (B, K_vocab, n, 2)
+            if anchor_ids is not None:
+                eps = eps[:, anchor_ids.cpu()]
+            eps = eps[:, :shape[1]].to(device, dtype)
         return self.hatna(eps) if self.hatna is not None else eps
 
     def cascade(self, points: torch.Tensor, t: torch.Tensor, anchors: torch.Tensor, values: list[torch.Tensor],
-                agent_q: torch.Tensor, ego_q: torch.Tensor) -> list[torch.Tensor]:
-        """One decoder call: noisy points (B, K, n, 2) m, t (B,) -> every stage's (B, K, n, 3)."""
+                agent_q: torch.Tensor, ego_q: torch.Tensor, anchor_ids: torch.Tensor | None = None
+                ) -> list[torch.Tensor]:
+        """One decoder call: noisy points (B, K, n, 2) m, t (B,) -> every stage's (B, K, n, 3).
+
+        anchor_ids: (K,) vocabulary index of each anchor (its learned embedding); None = 0 .. K-1."""
         b, k = points.shape[:2]
         q = self.query_encoder(sine_embedding(points).flatten(-2))                  # (B, K, D)
         if self.anchor_embedding is not None:
-            q = q + self.anchor_embedding.weight[:k]
+            q = q + (self.anchor_embedding.weight[:k] if anchor_ids is None else self.anchor_embedding(anchor_ids))
         temb = self.time_mlp(timestep_embedding(t, q.shape[-1]))[:, None]           # (B, 1, D)
         base = anchors[None, :, :, :2].expand(b, -1, -1, -1)
         ref = points
@@ -161,9 +176,11 @@ class Refiner(nn.Module):
         return [layer.bev.value_proj(dense_bev) for layer in self.layers]
 
     def forward(self, anchors: torch.Tensor, dense_bev: torch.Tensor, agent_q: torch.Tensor, ego_q: torch.Tensor,
-                generator: torch.Generator | None = None) -> list[torch.Tensor]:
+                anchor_ids: torch.Tensor | None = None, noise_seeds: torch.Tensor | None = None) -> list[torch.Tensor]:
         """anchors (K, n, 3) -> list over cascade stages of (B, K, n, 3); training mode: one noised pass,
-        eval mode: the truncated DDIM chain (only the last call's stages are returned)."""
+        eval mode: the truncated DDIM chain (only the last call's stages are returned). anchor_ids (K,): the
+        vocabulary indices of `anchors` when they are a subset of the vocabulary (None: all, in order);
+        noise_seeds (B,): per-scene seeds of the test-time noise (None: the global RNG)."""
         cfg = self.cfg
         b = dense_bev.shape[0]
         values = self.values(dense_bev)
@@ -171,18 +188,18 @@ class Refiner(nn.Module):
         dev = dense_bev.device
         if cfg.refiner == "regression":
             return self.cascade(anchors[None, :, :, :2].expand(b, -1, -1, -1), torch.zeros(b, device=dev, dtype=torch.long),
-                                anchors, values, agent_q, ego_q)
+                                anchors, values, agent_q, ego_q, anchor_ids)
         if self.training:
-            t = torch.randint(0, cfg.trunc_steps_train, (b,), device=dev, generator=generator)
-            x_t = self.ddim.add_noise(x0, self.noise(x0.shape, dev, x0.dtype, generator), t).clamp(-1, 1)
-            return self.cascade(self.denorm(x_t), t, anchors, values, agent_q, ego_q)
+            t = torch.randint(0, cfg.trunc_steps_train, (b,), device=dev)
+            x_t = self.ddim.add_noise(x0, self.noise(x0.shape, dev, x0.dtype), t).clamp(-1, 1)
+            return self.cascade(self.denorm(x_t), t, anchors, values, agent_q, ego_q, anchor_ids)
         steps = truncated_timesteps(cfg.trunc_step_infer, cfg.infer_steps)
         t0 = torch.full((b,), steps[0], device=dev, dtype=torch.long)
-        x = self.ddim.add_noise(x0, self.noise(x0.shape, dev, x0.dtype, generator), t0)
+        x = self.ddim.add_noise(x0, self.noise(x0.shape, dev, x0.dtype, noise_seeds, anchor_ids), t0)
         outs = []
         for i, step in enumerate(steps):
             t = torch.full((b,), step, device=dev, dtype=torch.long)
-            outs = self.cascade(self.denorm(x.clamp(-1, 1)), t, anchors, values, agent_q, ego_q)
+            outs = self.cascade(self.denorm(x.clamp(-1, 1)), t, anchors, values, agent_q, ego_q, anchor_ids)
             prev = steps[i + 1] if i + 1 < len(steps) else -1
             x = self.ddim.step(self.norm(outs[-1][..., :2]), step, x, prev)
         return outs

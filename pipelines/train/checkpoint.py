@@ -57,3 +57,11 @@ def check_resumable(ckpt: dict[str, Any], config_hash: str, vocab_hash: str, met
         raise ManifestMismatchError(f"{where} was written with another training config (hash {ckpt['config_hash']})",
                                     expected=f"the same config (hash {config_hash}); see config.json in the run",
                                     fix="resume with the run's config.json / flags, or start a new run (--out)")
+
+
+def clear_checkpoints(out_dir: str | Path) -> None:
+    """Remove a run directory's checkpoints (last.pt, epoch-NNNN.pt) before a fresh run of another config
+    trains there (its metrics files are truncated by the new run itself)."""
+    out_dir = Path(out_dir)
+    for path in [out_dir / LAST, *out_dir.glob("epoch-*.pt")]:
+        path.unlink(missing_ok=True)

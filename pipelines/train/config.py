@@ -84,6 +84,18 @@ class TrainConfig:
             raise ConfigError("sim_targets = 'vocab+refined' needs the CdDrive model", fix="use sim_targets = 'vocab'")
 
 
+#: keys of a train TOML's [train] section that name the run's files rather than what is learned (the flags
+#: --out, --features, --val-features, --vocab win over them); `cddrive ablate` writes them per run
+PATH_KEYS = ("out", "features", "val_features", "vocab")
+
+
+def split_paths(section: Mapping[str, Any]) -> tuple[dict[str, str], dict[str, Any]]:
+    """A [train] section -> (its PATH_KEYS, everything else: the TrainConfig layer)."""
+    section = {k.replace("-", "_"): v for k, v in section.items()}
+    return ({k: str(v) for k, v in section.items() if k in PATH_KEYS},
+            {k: v for k, v in section.items() if k not in PATH_KEYS})
+
+
 def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any] | None) -> dict[str, Any]:
     """A copy of `base` with `over` merged in (nested mappings merged key by key; None values skipped)."""
     out = dict(base)

@@ -168,13 +168,19 @@ def _install_sigint(stop: StopFlag):
 
 
 def validate(model: torch.nn.Module, data: TrainData, cfg: TrainConfig, device: torch.device,
-             progress: TrainProgress | None = None) -> dict[str, Any]:
-    """The validation metrics (validation.py) over the held-out dataset (capped at val_max_scenes)."""
+             ctx: DistContext | None = None) -> dict[str, Any]:
+    """The validation metrics (validation.py) over the held-out dataset (capped at val_max_scenes).
+
+    Under torchrun every process validates its share of the batches (a collective: every rank calls it) and
+    the main process merges them; the metrics are the same whatever the number of processes. Returns the
+    summary on the main process, {} on the others.
+    """
     if data.val is None or len(data.val) == 0:
         return {}
+    rank, world = (ctx.rank, ctx.world_size) if ctx is not None else (0, 1)
     n = len(data.val) if cfg.val_max_scenes is None else min(len(data.val), cfg.val_max_scenes)
     bs = max(1, min(cfg.batch_size, 32))
-    batches = [list(range(i, min(n, i + bs))) for i in range(0, n, bs)]
+    batches = [list(range(i, min(n, i + bs))) for i in range(0, n, bs)][rank::world]
     loader = DataLoader(data.val, batch_sampler=batches, collate_fn=data.collate, num_workers=0,
                         generator=torch.Generator().manual_seed(0))
     acc = ValidationAccumulator(tuple(data.metric_names), data.benchmark)
@@ -182,13 +188,13 @@ def validate(model: torch.nn.Module, data: TrainData, cfg: TrainConfig, device: 
     was_training = model.training
     model.eval()
     with torch.no_grad(), _autocast(cfg, device):
-        for batch in loader:
+        for indices, batch in zip(batches, loader):
             batch = batch.to(device)
             t = batch.targets
             b = t.trajectory.shape[0]
             vocab_b = vocab[None].expand(b, -1, -1, -1)
             if isinstance(model, CdDrive):
-                out = model(batch.inputs)
+                out = model(batch.inputs, noise_seeds=torch.as_tensor(indices))  # noise seeded per scene
                 plan = select(out, cfg.model)
                 k = vocab.shape[0]
                 has_vocab = cfg.model.candidate_set in ("vocab", "unified")
@@ -199,6 +205,12 @@ def validate(model: torch.nn.Module, data: TrainData, cfg: TrainConfig, device: 
                 pred = model(batch.inputs).float()
                 acc.add(vocab_b, None, pred, t.trajectory, None, None, t.pdm, t.pdm_valid)
     model.train(was_training)
+    if world > 1:
+        parts = [None] * world
+        torch.distributed.all_gather_object(parts, acc)
+        if rank != 0:
+            return {}
+        acc = ValidationAccumulator.merged(parts)
     return acc.summary()
 
 
@@ -381,8 +393,9 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
                 if on_step is not None:
                     on_step(step, stop)
             val = {}
-            if ctx.is_main and ((epoch + 1) % cfg.val_every_epochs == 0 or epoch + 1 == cfg.epochs):
-                val = validate(model, data, cfg, device)
+            if (epoch + 1) % cfg.val_every_epochs == 0 or epoch + 1 == cfg.epochs:
+                broadcast_buffers(model, ctx)  # every process validates the weights rank 0 holds
+                val = validate(model, data, cfg, device, ctx)
                 last_val = val
             barrier(ctx)
             if ctx.is_main:

@@ -99,6 +99,19 @@ class ValidationAccumulator:
             score = pdm_score_from_subscores(pdm[ok].float(), self.metric_names, self.benchmark)
             self.picked_score += score[torch.arange(len(pick)), pick].tolist()
 
+    @classmethod
+    def merged(cls, parts: list["ValidationAccumulator"]) -> "ValidationAccumulator":
+        """One accumulator holding the scenes of all `parts` (the processes' shares of a validation)."""
+        out = cls(parts[0].metric_names, parts[0].benchmark)
+        for part in parts:
+            for key, values in part.min_ade.items():
+                out.min_ade[key] += values
+            out.ade_selected += part.ade_selected
+            out.picked_score += part.picked_score
+            out.probs += part.probs
+            out.targets += part.targets
+        return out
+
     def summary(self) -> dict[str, float | None]:
         mean = lambda xs: float(np.mean(xs)) if xs else None  # noqa: E731
         out: dict[str, float | None] = {f"val_min_ade_{k}": mean(v) for k, v in self.min_ade.items()}

@@ -40,15 +40,37 @@ class DoublePlanner:
                  vocab_sha256: str | None = None, fail_tokens_speed: float | None = None):
         self.vocabulary = torch.as_tensor(vocabulary)
         self.benchmark, self.preset = benchmark, preset
+        self.kind = "ego-status-mlp" if preset == "ego-status-mlp" else "cddrive"
+        self.uses_camera = False
+        self.num_anchors = 0 if self.kind == "ego-status-mlp" else len(vocabulary)
         self.vocab_sha256 = vocab_sha256 or vocabulary_hash(vocabulary)
         self.metric_names = V2_NAMES if benchmark == "v2" else V1_NAMES
-        self.calls = 0
+        self.calls = []
 
     def to(self, device):
         return self
 
-    def plan(self, inputs: PlannerInputs) -> PlanOutput:
-        self.calls += 1
+    def plan(self, inputs: PlannerInputs, candidate_set: str | None = None, anchors=None, seeds=None) -> PlanOutput:
+        """Unified output of every anchor, cut to the candidate set and anchors asked for (this double's
+        scores do not depend on the other candidates, so cutting equals planning with the subset)."""
+        self.calls.append((candidate_set, None if anchors is None else anchors.tolist()))
+        out = self._unified(inputs)
+        if out.candidates.shape[1] == 1:
+            return out
+        source, anchor = out.candidate_source, out.candidate_anchor
+        keep = torch.ones(source.shape, dtype=torch.bool)
+        if candidate_set in ("vocab", "refined"):
+            keep &= source == (SOURCE_VOCAB if candidate_set == "vocab" else SOURCE_REFINED)
+        if anchors is not None:
+            keep &= torch.isin(anchor, anchors)
+        idx = torch.nonzero(keep)[:, 0]
+        score = out.score[:, idx]
+        selected = score.argmax(1)
+        cands = out.candidates[:, idx]
+        return PlanOutput(cands[torch.arange(cands.shape[0]), selected], selected, cands, source[idx], anchor[idx],
+                          out.sub_scores[:, idx], out.metric_names, out.imitation[:, idx], score)
+
+    def _unified(self, inputs: PlannerInputs) -> PlanOutput:
         status = inputs.status
         b = status.shape[0]
         speed = torch.hypot(status[:, 4], status[:, 5])                       # (B,)

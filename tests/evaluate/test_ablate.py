@@ -21,7 +21,7 @@ SECTION = {
     "baselines": ["constant-velocity"], "bootstrap": {"resamples": 100},
     "runs": [{"name": "cddrive"}, {"name": "k512", "features": "feat512", "train": {"vocab": "v512.npy"}},
              {"name": "no-hatna", "train": {"hatna": False}}, {"name": "regression", "train": {"refiner": "regression"}},
-             {"name": "online-targets", "train": {"sim_targets": "vocab+refined", "model": {"width": 8}}}],
+             {"name": "online-targets", "train": {"sim_targets": "vocab+refined", "model": {"d_model": 8}}}],
     "extra": [{"name": "cddrive-vocab-5", "run": "cddrive", "candidate_set": "vocab", "num_candidates": 5}],
 }
 
@@ -92,7 +92,9 @@ def test_ablate_tables_resume_and_retrain_one_run(world, tmp_path, setup):
     assert "± : standard deviation over training seeds" in md and "Paired differences" in md
     resolved = tomllib.loads((tmp_path / "abl" / "runs" / "online-targets" / "seed1" / "train.toml").read_text())
     assert resolved["train"]["seed"] == 1 and resolved["train"]["sim_targets"] == "vocab+refined"
-    assert resolved["model"]["width"] == 8
+    assert resolved["train"]["model"]["d_model"] == 8   # `cddrive train` reads [train] and [train.model]
+    no_hatna = tomllib.loads((tmp_path / "abl" / "runs" / "no-hatna" / "seed0" / "train.toml").read_text())
+    assert no_hatna["train"]["model"]["hatna"] is False and no_hatna["train"]["out"].endswith("no-hatna/seed0")
     # a rerun trains and evaluates nothing
     again = _run(cfg, world, tmp_path, setup, trainer)
     assert len(trainer.calls) == 10 and not again.trained and not again.evaluated
@@ -114,10 +116,13 @@ def test_ablate_bad_config_and_failed_training(tmp_path):
         ablate.ablate_config({"runs": [{"name": "cddrive"}], "extra": [{"name": "x", "run": "nope"}]})
     with pytest.raises(ConfigError, match="unknown config key"):
         ablate.ablate_config({"runs": [{"name": "cddrive", "epochs": 3}]})
+    bad = ablate.ablate_config({"runs": [{"name": "cddrive"}, {"name": "wide", "train": {"width": 8}}]})
+    with pytest.raises(ConfigError, match="run 'wide': unknown train key 'width'"):
+        ablate.run_ablate(bad, None, None, tmp_path / "bad", trainer=lambda *a: pytest.fail("trained"))
     cfg = ablate.ablate_config({"runs": [{"name": "cddrive"}]})
     with pytest.raises(CddriveError, match="exited with code 1"):
         ablate.ensure_trained(cfg, cfg.runs[0], 0, tmp_path, ablate.subprocess_trainer(["false"]))
-    assert not (tmp_path / "runs" / "cddrive" / "seed0" / ablate.TRAIN_DONE).exists()
+    assert not json.loads((tmp_path / "runs" / "cddrive" / "seed0" / ablate.TRAIN_DONE).read_text())["finished"]
 
 
 def test_dump_toml_round_trips():

@@ -21,8 +21,8 @@ from pipelines.planner.output import SOURCE_REFINED, SOURCE_VOCAB
 class KinkyPlanner(DoublePlanner):
     """The double with zig-zag refined candidates (what uniform noise without HATNA can leave)."""
 
-    def plan(self, inputs):
-        out = super().plan(inputs)
+    def plan(self, inputs, candidate_set=None, anchors=None, seeds=None):
+        out = super().plan(inputs, candidate_set, anchors, seeds)
         k = self.vocabulary.shape[0]
         zig = torch.tensor([0.0, 0.6, -0.6, 0.6, -0.6, 0.6, -0.6, 0.0])
         cands = out.candidates.clone()

@@ -5,6 +5,7 @@ import os
 import socket
 from pathlib import Path
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
@@ -36,8 +37,11 @@ def _weights_worker(rank: int, world: int, port: int, out: str) -> None:
     from pipelines.train.toy import tiny_train_overrides, toy_data
     cfg = resolve_train_config(preset("synth-small"), tiny_train_overrides(epochs=1, batch_size=8, plot_every_epochs=-1,
                                                                            device="cpu"))
-    res = loop.train(cfg, toy_data(16, 4, 16), Path(out) / "run")
-    torch.save({"steps": res.steps, "state": captured["model"].state_dict()}, Path(out) / f"rank{rank}.pt")
+    data = toy_data(16, 12, 16)                                  # 12 validation scenes: 2 batches, one per rank
+    res = loop.train(cfg, data, Path(out) / "run")
+    alone = loop.validate(captured["model"], data, cfg, torch.device("cpu")) if rank == 0 else {}
+    torch.save({"steps": res.steps, "state": captured["model"].state_dict(), "val": res.last_validation,
+                "val_alone": alone}, Path(out) / f"rank{rank}.pt")
     dist.barrier()
     dist.destroy_process_group()
 
@@ -49,6 +53,11 @@ def test_two_process_gloo_ddp_ends_with_identical_weights(tmp_path):
     assert a["steps"] == b["steps"] == 2                         # 16 scenes / global batch 8
     init = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
     assert init["position"]["step"] == 2 and len(init["rng"]) == 2
+    # the processes' validation shares merged equal one process validating every scene with the same weights
+    assert a["val"]["val_scenes"] == 12 and b["val"] == {}
+    assert a["val"].keys() == a["val_alone"].keys()
+    for key, value in a["val_alone"].items():
+        assert a["val"][key] == (None if value is None else pytest.approx(value, rel=1e-9)), key
     for k in a["state"]:
         assert torch.equal(a["state"][k], b["state"][k]), k
         assert torch.equal(a["state"][k], init["state"]["model"][k]), k
