@@ -10,7 +10,8 @@ and tag v1.1; shared/spec/navsim-metrics.md 6), as facts restated:
   along their heading (reversed when driving backwards); one occupancy map per two 10 Hz steps
   (observation_sample_res 2), so step i shows the forecast at (i // 2) * 0.2 s; red lights from the t0
   status on the *corrected* route; objects intersecting the t0 ego footprint are "collided" and ignored
-  (red lights only when the footprint lies within them);
+  (red lights only when the footprint lies within them); upstream's planner keeps that set from scene to
+  scene (never reset), dropping remembered tracks from the forecast: `Forecast(remembered=...)`;
 - proposals: 3 paths (centerline, and the centerline shifted -1 m and +1 m to the left) x 5 IDM policies
   (target speed = fraction {0.2 .. 1.0} of the starting lane's speed limit, or of 15 m/s), min gap 1 m,
   headway 1.5 s, accel 1.5, decel 3.0, exponent 10, explicit Euler at 0.1 s; ego progress starts at the
@@ -102,16 +103,23 @@ class Forecast:
     """PDM-Closed's constant-velocity forecast (PDMObservation.update), as arrays.
 
     tokens: static, then vehicles, pedestrians, bicycles (each nearest-first), then red lights.
+    remembered: tokens PDM-Closed collided with in earlier scenes (upstream's `_collided_track_ids` of a
+    reused planner): objects with these track tokens are left out of the forecast, remembered red-light
+    tokens keep their polygons but are ignored as leading agents.
+    collided: remembered + what this scene appends (objects intersecting the t0 ego footprint; red lights
+    only when the footprint lies within them), first-append order, without repeats.
     """
 
     def __init__(self, ego_pose: np.ndarray, objects: T0Objects, red_ids: Sequence[str], red_polys: Sequence[Any],
-                 config: PDMClosedConfig):
+                 config: PDMClosedConfig, remembered: Sequence[str] = ()):
         self.config = config
         ego_center = ego_boxes(ego_pose, config)[:2]
         names = np.asarray(objects.names).astype(str)
         boxes = np.asarray(objects.boxes, dtype=np.float64).reshape(-1, 5)
         dist = np.hypot(boxes[:, 0] - ego_center[0], boxes[:, 1] - ego_center[1])
         keep = (names != "ego") & ~(dist > config.map_radius_m)
+        if len(remembered):
+            keep &= ~np.isin(np.asarray(objects.tokens).astype(str), np.asarray(list(remembered), dtype=str))
         idx_all = np.nonzero(keep)[0]
         self.unique = {str(objects.tokens[i]): int(i) for i in idx_all}
         self.all_boxes, self.all_velocity, self.all_names = boxes, np.asarray(objects.velocity, float), names
@@ -156,13 +164,14 @@ class Forecast:
         ego_poly = polygons_from_corners(box_corners(ego_boxes(ego_pose, config)))
         polys0 = self.polygons(0)
         hits = self.tree(0).query(ego_poly, predicate="intersects")
-        collided = []
-        for h in hits:
+        collided = list(dict.fromkeys(str(t) for t in remembered))
+        for h in np.sort(hits):
             tok = self.tokens[int(h)]
             if "red_light" in tok and not shapely.within(ego_poly, polys0[int(h)]):
                 continue
             collided.append(tok)
-        self.collided = set(collided)
+        self.collided_order = tuple(dict.fromkeys(collided))
+        self.collided = set(self.collided_order)
 
     def local_index(self, time_idx: int) -> int:
         return time_idx // self.config.observation_sample_res
@@ -213,13 +222,52 @@ def _idm_propagate(prev: np.ndarray, lead: np.ndarray, target_v: np.ndarray, cfg
 
 @dataclass(frozen=True, eq=False)
 class PDMClosedResult:
-    """poses: (51, 3) best trajectory (global, t0 .. 5 s); proposals: (15, 41, 3); scores: (15,); best: int."""
+    """poses: (51, 3) best trajectory (global, t0 .. 5 s); proposals: (15, 41, 3); scores: (15,); best: int;
+    unstable: the choice of `best` sits on a knife edge (`choice_unstable`)."""
 
     poses: np.ndarray
     proposals: np.ndarray
     simulated: np.ndarray
     scores: np.ndarray
     best: int
+    unstable: bool = False
+
+
+def choice_unstable(normed: Any, proposals: np.ndarray, best: int, pdm_config: Any) -> bool:
+    """Whether PDM-Closed's argmax could pick another trajectory in another correct implementation.
+
+    A proposal j with a trajectory different from the best's (a pose more than `same_trajectory_tol_m` apart)
+    competes when (a) its score is within `score_tie_tol` of the best's and the tie is not structural, or (b)
+    knife-edge sub-scores (`normed.unstable`) of j or of the best let j's highest score reach the best's lowest
+    (`scorer.score_bounds`). A tie is structural when the scores and EPs are equal and neither EP is a progress
+    ratio within `score_tie_tol` of 1 from two different floats (equal sub-scores, EP clipped at 1 or exactly
+    x / x, give bit-identical scores in every implementation); a near tie from two nearly equal progresses
+    (e.g. the centerline and a parallel path on a straight road) is decided by rounding.
+
+    Args:
+        normed: (P,) SubScores of the proposals, EP normalised in the batch.
+        proposals: (P, 41, 3) proposal poses.
+        best: index of the chosen proposal.
+    """
+    from .scorer import score_bounds
+
+    tol = pdm_config.knife_edge.score_tie_tol
+    scores = np.asarray(normed.score, dtype=np.float64)
+    gap = np.abs(proposals - proposals[best]).reshape(len(proposals), -1).max(axis=1)
+    other = gap > pdm_config.knife_edge.same_trajectory_tol_m
+    other[best] = False
+    if not other.any():
+        return False
+    z = float(np.max(normed.progress_m * normed.multiplicative_metrics_prod))
+    num = normed.progress_m * (normed.multiplicative_metrics_prod if pdm_config.version == "v1" else 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fragile = (z > pdm_config.progress_distance_threshold_m) & (num != z) & (np.abs(num / z - 1.0) <= tol)
+    ep = np.asarray(normed.ego_progress)
+    structural = (scores == scores[best]) & (ep == ep[best]) & ~fragile & ~fragile[best]
+    near = (np.abs(scores - scores[best]) <= tol) & ~structural
+    lo, hi = score_bounds(normed, pdm_config)
+    overlap = (hi >= lo[best] - tol) & ((normed.unstable != 0) | (normed.unstable[best] != 0))
+    return bool(np.any(other & (near | overlap)))
 
 
 class _Generator:
@@ -379,11 +427,13 @@ def run_pdm_closed(initial_state: np.ndarray, centerline: PDMPath, speed_limit_m
     inner_cfg = _internal_config(pdm_config, cfg)
     ctx = pdm_closed_context(base_context, forecast, cfg, cfg.observation_steps + 1)
     sub = _scorer.score_states(ctx, simulated, inner_cfg, history=False)
-    scores = np.asarray(_scorer.normalize_in_batch(sub, inner_cfg).score, dtype=np.float64)
+    normed = _scorer.normalize_in_batch(sub, inner_cfg)
+    scores = np.asarray(normed.score, dtype=np.float64)
     best = int(np.argmax(scores))
+    unstable = choice_unstable(normed, proposals, best, inner_cfg)
     for t in range(cfg.proposal_steps + 1, cfg.trajectory_steps + 1):
         gen.step([best], t)
-    return PDMClosedResult(gen.states[best].copy(), proposals, simulated, scores, best)
+    return PDMClosedResult(gen.states[best].copy(), proposals, simulated, scores, best, unstable)
 
 
 def _internal_config(pdm_config: Any, cfg: PDMClosedConfig) -> Any:
@@ -396,5 +446,5 @@ def _internal_config(pdm_config: Any, cfg: PDMClosedConfig) -> Any:
     return dataclasses.replace(pdm_config, **changes) if changes else pdm_config
 
 
-__all__ = ["PDMClosedConfig", "Forecast", "T0Objects", "PDMClosedResult", "run_pdm_closed",
+__all__ = ["PDMClosedConfig", "Forecast", "T0Objects", "PDMClosedResult", "run_pdm_closed", "choice_unstable",
            "ego_boxes", "STATE_SIZE"]
