@@ -29,10 +29,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import logging
-import subprocess
-import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,30 +39,28 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from pipelines.core.atomic import write_json_atomic, write_text_atomic
-from pipelines.core.manifest import content_key, run_once
 from pipelines.core.config import layer_config
-from pipelines.core.errors import CddriveError, ConfigError, DataFormatError, MissingDataError
+from pipelines.core.errors import ConfigError, DataFormatError, MissingDataError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.core.progress import NullProgress, Progress
 from pipelines.planner.checkpoint import LAST
 from pipelines.planner.config import PlannerConfig
 from pipelines.scenes.filters import Split
-from pipelines.train.checkpoint import clear_checkpoints
 from pipelines.train.config import PATH_KEYS, TrainConfig
+from pipelines.train.runs import Trainer, dump_toml, ensure_run, subprocess_trainer
 
-from .agents import CANDIDATE_SETS, PlannerAgent
+from .agents import CANDIDATE_SETS
 from .bootstrap import BootstrapConfig
-from .loop import ADE_CSV, CANDIDATES, EvalConfig, run_eval
+from .compare import evaluate_once
+from .loop import ADE_CSV, CANDIDATES, EvalConfig
 from .results import SceneScores, read_scores_csv
-from .sources import (AgentSpec, FeatureSource, build_agent, check_planner, load_planner, open_feature_source,
-                      resolve_device)
+from .sources import AgentSpec, FeatureSource, load_planner, open_feature_source, resolve_device
 from .tables import PAPER_COLUMNS, RowInput, Table, build_table, scores_row, table_markdown, write_table
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT = LAST  # what `cddrive train` writes into its run directory
 TRAIN_DONE = "ablate.done.json"
-EVAL_DONE = "eval.done.json"
 BASELINES = ("constant-velocity", "human", "pdm-closed", "vocab-oracle")
 
 
@@ -165,38 +160,6 @@ def _merge(base: dict, over: Mapping[str, Any]) -> dict:
     return out
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ConfigError(f"cannot write {v!r} ({type(v).__name__}) to a train config", expected="str, number, bool, list")
-
-
-def dump_toml(data: Mapping[str, Any]) -> str:
-    """A small TOML writer for train configs (tables of scalars and lists, nested tables)."""
-    lines: list[str] = []
-
-    def emit(table: Mapping[str, Any], prefix: str) -> None:
-        scalars = {k: v for k, v in table.items() if not isinstance(v, Mapping)}
-        tables = {k: v for k, v in table.items() if isinstance(v, Mapping)}
-        if prefix and (scalars or not tables):
-            lines.append(f"[{prefix}]")
-        for k, v in scalars.items():
-            lines.append(f"{k} = {_toml_value(v)}")
-        if scalars:
-            lines.append("")
-        for k, v in tables.items():
-            emit(v, f"{prefix}.{k}" if prefix else k)
-
-    emit(data, "")
-    return "\n".join(lines).rstrip() + "\n"
-
-
 #: the train TOML's section and the keys ablate sets per run (the seam to `cddrive train`, which reads
 #: [train] and its [train.model] table, and takes out / features / val_features / vocab from [train] too)
 TRAIN_SECTION, MODEL_TABLE, SEED_KEY, OUT_KEY = "train", "model", "seed", "out"
@@ -254,44 +217,13 @@ def train_toml(config: AblateConfig, run: RunSpec, seed: int, run_dir: Path) -> 
     return dump_toml(merged)
 
 
-Trainer = Callable[[Path, str, bool], None]
-
-
-def subprocess_trainer(launcher: Sequence[str] = ()) -> Trainer:
-    """`cddrive train --config FILE --preset P [--resume]` in a child process (or under `launcher`, e.g. torchrun)."""
-
-    def train(config_path: Path, preset: str, resume: bool) -> None:
-        head = list(launcher) + ["-m", "cddrive_cli.app"] if launcher else [sys.executable, "-m", "cddrive_cli.app"]
-        cmd = head + ["train", "--config", str(config_path), "--preset", preset] + (["--resume"] if resume else [])
-        log.info("training: %s", " ".join(cmd))
-        proc = subprocess.run(cmd, check=False)
-        if proc.returncode != 0:
-            raise CddriveError(f"`{' '.join(cmd)}` exited with code {proc.returncode}",
-                               fix="see its output above; rerun `cddrive ablate` to resume from the last checkpoint")
-
-    return train
-
-
 def ensure_trained(config: AblateConfig, run: RunSpec, seed: int, out_dir: Path, trainer: Trainer) -> tuple[Path, bool]:
     """Train one (run, seed) unless finished with the same resolved config (resumed when interrupted; a run
     of another config in the same directory is cleared first); returns (checkpoint, trained now)."""
     run_dir = out_dir / "runs" / run.name / f"seed{seed}"
-    text = train_toml(config, run, seed, run_dir)
     preset = run.preset or config.preset
-    ckpt = run_dir / CHECKPOINT
-
-    def work(resume: bool) -> None:
-        cfg_path = write_text_atomic(run_dir / "train.toml", text)
-        if not resume:
-            clear_checkpoints(run_dir)
-        trainer(cfg_path, preset, resume)
-        if not ckpt.is_file():
-            raise MissingDataError(f"training run {run.name} seed {seed} wrote no {CHECKPOINT} in {run_dir}",
-                                   fix="check the train config's output directory ([train] out)")
-
-    now = run_once(run_dir, content_key(text, preset), work, product=CHECKPOINT, marker=TRAIN_DONE,
-                   info={"run": run.name, "seed": seed, "preset": preset})
-    return ckpt, now
+    return ensure_run(run_dir, train_toml(config, run, seed, run_dir), preset, trainer, marker=TRAIN_DONE,
+                      info={"run": run.name, "seed": seed})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -329,12 +261,6 @@ def planned_rows(config: AblateConfig) -> list[Row]:
     return rows
 
 
-def _eval_key(row: Row, checkpoint: Path | None, config: AblateConfig) -> str:
-    stamp = None if checkpoint is None else (checkpoint.stat().st_size, checkpoint.stat().st_mtime_ns)
-    return content_key(vars(row), stamp, config.benchmark, config.split, config.features, config.vocab,
-                       config.targets, config.batch_size, config.run(row.run).features if row.run else None)
-
-
 @dataclass
 class AblateResult:
     out_dir: Path
@@ -366,7 +292,7 @@ def run_ablate(config: AblateConfig, split: Split, maps_root: str | Path | None,
     trainer = trainer or subprocess_trainer(config.launcher)
     planner_loader = planner_loader or load_planner
     cache_dir = Path(cache_dir) if cache_dir else out_dir / f"metric_cache_{split.name}_{config.benchmark}"
-    device = resolve_device(config.device)
+    resolve_device(config.device)  # CUDA asked for and absent: an error before anything trains
     if config.run(config.reference) is None:
         raise ConfigError(f"reference run {config.reference!r} is not among the runs {[r.name for r in config.runs]}",
                           fix="add an [[ablate.runs]] entry named like ablate.reference (cddrive by default)")
@@ -400,25 +326,18 @@ def run_ablate(config: AblateConfig, split: Split, maps_root: str | Path | None,
             results[row.name].append(row_dir)
             label = f"eval {row.name}" + ("" if seed is None else f" seed {seed}")
 
-            def work(resume: bool, row=row, ckpt=ckpt, seed=seed, row_dir=row_dir) -> None:
-                if row.run:
-                    feats = features_of(config.run(row.run))
-                    planner = planner_loader(str(ckpt), device)
-                    check_planner(planner, config.benchmark, features_vocab=feats.vocab_sha256,
-                                  features_cameras=feats.has_cameras, source=str(ckpt))
-                    agent = PlannerAgent(planner, str(getattr(planner, "kind", "cddrive")), name=row.name,
-                                         device=device, candidate_set=row.candidate_set,
-                                         num_candidates=row.num_candidates, subset_seed=seed or 0)
-                else:
-                    feats = None
-                    agent = build_agent(AgentSpec(agent=row.agent, targets=config.targets), config.benchmark,
-                                        vocabulary=vocabulary)
-                run_eval(split, maps_root, cache_dir, row_dir, agent, eval_cfg, features=feats, executor=executor,
-                         progress=progress, inputs={"checkpoint": None if ckpt is None else str(ckpt),
-                                                    "ablate_row": row.name})
-
-            ran = run_once(row_dir, _eval_key(row, ckpt, config), work, marker=EVAL_DONE,
-                           info={"row": vars(row), "seed": seed})
+            if row.run:  # the checkpoint's kind (cddrive or ego-status-mlp) with the row's candidate set
+                run = config.run(row.run)
+                spec = AgentSpec(checkpoint=str(ckpt), device=config.device, candidate_set=row.candidate_set,
+                                 num_candidates=row.num_candidates, subset_seed=seed or 0, name=row.name)
+                ran = evaluate_once(spec, split, maps_root, cache_dir, row_dir, eval_cfg,
+                                    features=lambda run=run: features_of(run),
+                                    features_path=run.features or config.features, planner_loader=planner_loader,
+                                    executor=executor, progress=progress, inputs={"ablate_row": row.name})
+            else:
+                ran = evaluate_once(AgentSpec(agent=row.agent, targets=config.targets), split, maps_root, cache_dir,
+                                    row_dir, eval_cfg, vocabulary=vocabulary, executor=executor, progress=progress,
+                                    inputs={"ablate_row": row.name})
             (evaluated if ran else skipped).append(label)
     tables, missing = build_tables(config, results)
     paths: dict[str, Path] = {}
