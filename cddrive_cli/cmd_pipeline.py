@@ -1,9 +1,13 @@
 """`cddrive pipeline`: the whole chain on the synthetic world (or any data root) from one TOML file.
 
-synth -> extract -> build-vocab -> cache-metrics, each stage writing the files the next one reads
-(the same stage functions the single commands call). A rerun reuses the world when its config matches and
-the metric-cache and target shards already written (for the same vocabulary); extract and build-vocab take
-seconds and are redone (deterministically). `--fresh` redoes everything.
+synth -> extract -> build-vocab -> cache-metrics (training and test split) -> cache-features (both) ->
+train -> eval (the trained planner beside baseline agents, one table with intervals), each stage writing
+the files the next one reads (the same stage functions the single commands call; `train` is `cddrive
+train` in a child process, under `[pipeline] train_launcher` such as torchrun). A rerun reuses what is
+finished: the world when its config matches, metric-cache, target and feature shards already written, a
+finished training run of the same config and data (an interrupted one is resumed), and finished
+evaluations of the same checkpoint; extract and build-vocab take seconds and are redone
+(deterministically). `--fresh` redoes everything; `[pipeline] until` stops after a stage.
 """
 from __future__ import annotations
 
@@ -14,35 +18,66 @@ from typing import Optional
 import typer
 
 from pipelines.core.config import config_hash, layer_config, read_toml
-from pipelines.core.errors import CddriveError
+from pipelines.core.errors import CddriveError, ConfigError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.core.manifest import read_manifest
+from pipelines.evaluate.compare import EVAL_DONE, compare_agents
+from pipelines.evaluate.loop import EvalConfig
+from pipelines.evaluate.sources import AgentSpec, open_feature_source
+from pipelines.evaluate.tables import display_rows, table_note
+from pipelines.features.config import FeatureConfig
+from pipelines.features.stage import FeatureStageConfig, cache_features
 from pipelines.pdm.stages import MetricCacheStageConfig, cache_metrics
 from pipelines.scenes.filters import resolve_split
 from pipelines.synth.stage import SynthConfig, generate_world
+from pipelines.train.config import split_paths
+from pipelines.train.runs import TRAIN_DONE, dump_toml, ensure_run, subprocess_trainer
 from vocab.build import BuildVocabConfig, run_build_vocab
 from vocab.extract import ExtractConfig, run_extract
 
 from .cmd_build_vocab import render_build_vocab
 from .cmd_cache_metrics import render_targets
-from .console import RichProgress, err, handle_errors, out, print_failures
+from .console import RichProgress, err, handle_errors, out, print_failures, render_table
 
-app = typer.Typer()
+STAGES = ("synth", "extract", "build-vocab", "cache-metrics", "cache-features", "train", "eval")
+#: the agents the eval stage can run from the pipeline's own outputs
+PIPELINE_AGENTS = ("cddrive", "constant-velocity", "human", "pdm-closed", "vocab-oracle")
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
     """out_dir: where everything goes; data_root: an existing data root to use instead of synthesising
-    one; vocab_split / targets_split: the splits the vocabulary and the metric targets are built on;
-    executor / workers: how sharded stages run; benchmark: v1 or v2 targets."""
+    one; vocab_split / targets_split: the splits the vocabulary and the training targets are built on;
+    test_split: the held-out split (validation while training, and evaluation); executor / workers: how
+    sharded stages run; benchmark: v1 or v2 targets and evaluation; until: the last stage to run;
+    train_launcher: command prefix of the training process (e.g. ["torchrun", "--nproc_per_node", "2"]:
+    both cores of a CPU machine, one thread each); eval_agents: the agents of the final table (cddrive =
+    the planner trained here; the first row is the reference of the paired differences)."""
 
     out_dir: str = "out/synth"
     data_root: str | None = None
     vocab_split: str = "synth_train"
     targets_split: str = "synth_train"
+    test_split: str = "synth_test"
     executor: str = "process"
     workers: int = 0
     benchmark: str = "v2"
+    until: str = "eval"
+    train_launcher: tuple[str, ...] = ()
+    eval_agents: tuple[str, ...] = ("cddrive", "constant-velocity", "vocab-oracle")
+
+    def __post_init__(self) -> None:
+        if self.until not in STAGES:
+            raise ConfigError(f"pipeline.until = {self.until!r}", expected=f"one of {', '.join(STAGES)}")
+        for a in self.eval_agents:
+            if a not in PIPELINE_AGENTS:
+                raise ConfigError(f"pipeline.eval_agents holds {a!r}", expected=f"some of {', '.join(PIPELINE_AGENTS)}",
+                                  fix="evaluate other agents with `cddrive eval` on the pipeline's outputs")
+        if not self.eval_agents:
+            raise ConfigError("pipeline.eval_agents is empty", expected="at least one agent, e.g. [\"cddrive\"]")
+
+
+app = typer.Typer()
 
 
 def _reuse_world(root: Path, cfg: SynthConfig) -> bool:
@@ -57,56 +92,136 @@ def _reuse_world(root: Path, cfg: SynthConfig) -> bool:
 @handle_errors
 def pipeline(
     config: Path = typer.Option(..., "--config", help="Pipeline TOML ([pipeline], [synth], [extract], [build_vocab], "
-                                                      "[cache_metrics] sections); see examples/synth_pipeline.toml."),
+                                                      "[cache_metrics], [cache_features], [train], [eval] sections); "
+                                                      "see examples/synth_pipeline.toml."),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="Output directory [pipeline.out_dir]."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Parallel workers (0 = one per core)."),
-    fresh: bool = typer.Option(False, "--fresh", help="Redo every stage (the world, the metric cache and the "
-                                                      "targets) instead of reusing matching outputs."),
+    until: Optional[str] = typer.Option(None, "--until", help=f"Stop after this stage ({', '.join(STAGES)}) "
+                                                              "[pipeline.until, else eval]."),
+    fresh: bool = typer.Option(False, "--fresh", help="Redo every stage (the world, metric caches, targets, "
+                                                      "features, training, evaluations) instead of reusing outputs."),
 ) -> None:
-    """Run synth -> extract -> build-vocab -> cache-metrics and print the coverage and upper-bound tables."""
+    """Run the chain and print the coverage, upper-bound and evaluation tables (the last with 95% intervals)."""
     toml = read_toml(config)
     pcfg = layer_config(PipelineConfig, toml.get("pipeline"), {"out_dir": str(out_dir) if out_dir else None,
-                                                               "workers": workers})
+                                                               "workers": workers, "until": until})
     executor = ExecutorConfig(kind=pcfg.executor, workers=pcfg.workers)
     base = Path(pcfg.out_dir)
+    last = STAGES.index(pcfg.until) + 1
+    n = f"/{last}"
 
     if pcfg.data_root is None:
         scfg = layer_config(SynthConfig, toml.get("synth"))
         root = base / "world"
         if not fresh and _reuse_world(root, scfg):
-            err.print(f"[1/4] synth: reusing the world in {root} (same config)")
+            err.print(f"[1{n}] synth: reusing the world in {root} (same config)")
         else:
-            err.print(f"[1/4] synth: {scfg.logs} logs x {scfg.frames_per_log} frames -> {root}")
+            err.print(f"[1{n}] synth: {scfg.logs} logs x {scfg.frames_per_log} frames -> {root}")
             summary = generate_world(scfg, root, executor, RichProgress("logs"), overwrite=True)
             print_failures(summary["failures"], root / "failures.parquet")
         maps_root = root / "maps"
     else:
         root = Path(pcfg.data_root)
         maps_root = root / "maps"
-        err.print(f"[1/4] synth: skipped, using data root {root}")
+        err.print(f"[1{n}] synth: skipped, using data root {root}")
+    if last == 1:
+        return
 
     vocab_split = resolve_split(pcfg.vocab_split, root)
     expert = base / "expert" / f"{vocab_split.name}.parquet"
-    err.print(f"[2/4] extract: {vocab_split.name} -> {expert}")
+    err.print(f"[2{n}] extract: {vocab_split.name} -> {expert}")
     ecfg = layer_config(ExtractConfig, toml.get("extract"))
     extracted = run_extract(vocab_split, expert, ecfg, executor=executor, progress=RichProgress("logs"))
     print_failures(list(extracted.failures), extracted.failures_path)
     out.print(f"expert trajectories: {extracted.n_scenes} scenes from {extracted.n_logs} logs -> {expert}")
+    if last == 2:
+        return
 
     bcfg = layer_config(BuildVocabConfig, toml.get("build_vocab"))
     vocab_dir = base / "vocab"
-    err.print(f"[3/4] build-vocab: K = {bcfg.k} -> {vocab_dir}")
+    err.print(f"[3{n}] build-vocab: K = {bcfg.k} -> {vocab_dir}")
     built = run_build_vocab(expert, vocab_dir, bcfg, progress=RichProgress("steps"))
     render_build_vocab(built, bcfg)
+    if last == 3:
+        return
 
     mcfg = layer_config(MetricCacheStageConfig, {"benchmark": pcfg.benchmark,
                                                  "vocab_interval_s": built.vocabulary.interval_s},
                         toml.get("cache_metrics"), {"overwrite": True if fresh else None})
-    targets_split = resolve_split(pcfg.targets_split, root)
-    targets_dir = base / f"targets_{mcfg.benchmark}"
-    err.print(f"[4/4] cache-metrics ({mcfg.benchmark}): {targets_split.name} x {built.vocabulary.K} entries "
-              f"-> {targets_dir}")
-    targets = cache_metrics(targets_split, maps_root, base / f"metric_cache_{mcfg.benchmark}",
-                            built.vocabulary.poses, targets_dir, mcfg, executor=executor,
-                            progress=RichProgress(unit="logs"), vocab_source=str(built.vocabulary_path))
-    render_targets(targets, targets_split.name, mcfg.benchmark)
+    v = mcfg.benchmark
+    splits = {"train": resolve_split(pcfg.targets_split, root)}
+    if last > 4:  # training validates on, and eval runs on, the held-out split: its targets and features too
+        splits["test"] = resolve_split(pcfg.test_split, root)
+    targets_dirs, cache_dirs = {}, {}
+    for role, split in splits.items():
+        suffix = "" if role == "train" else "_test"
+        targets_dirs[role], cache_dirs[role] = base / f"targets_{v}{suffix}", base / f"metric_cache_{v}{suffix}"
+        err.print(f"[4{n}] cache-metrics ({v}): {split.name} x {built.vocabulary.K} entries -> {targets_dirs[role]}")
+        targets = cache_metrics(split, maps_root, cache_dirs[role], built.vocabulary.poses, targets_dirs[role], mcfg,
+                                executor=executor, progress=RichProgress(unit="logs"),
+                                vocab_source=str(built.vocabulary_path))
+        render_targets(targets, split.name, v)
+    if last == 4:
+        return
+
+    fcfg = FeatureStageConfig(features=layer_config(FeatureConfig, toml.get("cache_features")), overwrite=fresh)
+    stores = {}
+    for role, split in splits.items():
+        stores[role] = base / "features" / split.name
+        err.print(f"[5{n}] cache-features: {split.name} -> {stores[role]}")
+        built_store = cache_features(split, root, maps_root, targets_dirs[role], built.vocabulary.poses, stores[role],
+                                     fcfg, executor=executor, progress=RichProgress(unit="logs"),
+                                     vocab_interval_s=built.vocabulary.interval_s,
+                                     vocab_source=str(built.vocabulary_path))
+        print_failures(built_store.failures, built_store.failures_path)
+        out.print(f"feature store: {built_store.n_scenes} scenes ({built_store.n_shards_built} shards built, "
+                  f"{built_store.n_shards_reused} reused, cameras {'on' if built_store.cameras else 'off'}) "
+                  f"-> {stores[role]}")
+    if last == 5:
+        return
+
+    run_dir = base / "runs" / "cddrive"
+    files, section = split_paths(toml.get("train", {}))
+    if files:
+        raise ConfigError(f"[train] of {config} names {sorted(files)}",
+                          fix="leave them out: the pipeline trains on its own feature stores into <out>/runs/cddrive")
+    preset = str(section.pop("preset", "synth-small"))
+    text = dump_toml({"train": {**section, "features": str(stores["train"]), "val_features": str(stores["test"]),
+                                "vocab": str(built.vocabulary_path), "out": str(run_dir)}})
+    err.print(f"[6{n}] train ({preset}): {stores['train'].name} -> {run_dir}"
+              + (f" (launcher: {' '.join(pcfg.train_launcher)})" if pcfg.train_launcher else ""))
+    if fresh:
+        (run_dir / TRAIN_DONE).unlink(missing_ok=True)
+    ckpt, trained = ensure_run(run_dir, text, preset, subprocess_trainer(pcfg.train_launcher),
+                               key_extra=[_store_fingerprint(stores[r]) for r in ("train", "test")])
+    if not trained:
+        out.print(f"training: reusing the finished run in {run_dir} (same config and data)")
+    out.print(f"checkpoint: {ckpt}")
+    if last == 6:
+        return
+
+    ecfg_eval = layer_config(EvalConfig, {"benchmark": v}, toml.get("eval"))
+    specs = [AgentSpec(checkpoint=str(ckpt), name="cddrive") if a == "cddrive" else
+             AgentSpec(agent=a, targets=str(targets_dirs["test"]) if a == "vocab-oracle" else None)
+             for a in pcfg.eval_agents]
+    eval_dir = base / "eval"
+    if fresh:
+        for a in pcfg.eval_agents:
+            (eval_dir / a / EVAL_DONE).unlink(missing_ok=True)
+    err.print(f"[7{n}] eval ({v}): {', '.join(pcfg.eval_agents)} on {splits['test'].name} -> {eval_dir}")
+    result = compare_agents(specs, splits["test"], maps_root, cache_dirs["test"], eval_dir, ecfg_eval,
+                            features=lambda: open_feature_source(stores["test"]),
+                            features_path=str(stores["test"]), vocabulary=built.vocabulary.poses,
+                            executor=executor, progress=RichProgress(unit="scenes"))
+    t = result.table
+    render_table(t.title, list(t.label_columns) + list(t.value_columns), display_rows(t))
+    out.print(table_note(t))
+    if result.reused:
+        out.print(f"reused finished evaluations: {', '.join(result.reused)}")
+    out.print(f"table: {result.paths[1]} (also .csv, .tex); per-agent outputs under {eval_dir}")
+
+
+def _store_fingerprint(store: Path) -> dict:
+    """What identifies a feature store's content (config, dimensions, counts; not its write time)."""
+    m = read_manifest(store)
+    return {"config": m.config_hash, "dims": m.dims, "counts": m.counts}

@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 #: (train.toml, preset, resume) -> None
 Trainer = Callable[[Path, str, bool], None]
 TRAIN_TOML = "train.toml"
+TRAIN_DONE = "train.done.json"
 
 
 def _toml_value(v: Any) -> str:
@@ -87,13 +88,14 @@ def subprocess_trainer(launcher: Sequence[str] = ()) -> Trainer:
     return train
 
 
-def ensure_run(run_dir: str | Path, text: str, preset: str, trainer: Trainer, *, marker: str = "train.done.json",
-               info: Mapping[str, Any] | None = None) -> tuple[Path, bool]:
+def ensure_run(run_dir: str | Path, text: str, preset: str, trainer: Trainer, *, marker: str = TRAIN_DONE,
+               info: Mapping[str, Any] | None = None, key_extra: Any = None) -> tuple[Path, bool]:
     """Train the run a resolved train TOML describes unless `run_dir` holds it finished.
 
     Args:
         run_dir: the run directory (the TOML's [train] out should name it: that is where last.pt appears).
         text: the TOML; preset: `--preset`; trainer: how to train.
+        key_extra: more of what makes the run (e.g. the feature stores' fingerprints), JSON-able.
     Returns:
         (its last.pt, whether it trained now).
     Raises:
@@ -111,6 +113,6 @@ def ensure_run(run_dir: str | Path, text: str, preset: str, trainer: Trainer, *,
             raise MissingDataError(f"training run {run_dir} wrote no {LAST}",
                                    fix="check the train config's output directory ([train] out)")
 
-    now = run_once(run_dir, content_key(text, preset), work, product=LAST, marker=marker,
+    now = run_once(run_dir, content_key(text, preset, key_extra), work, product=LAST, marker=marker,
                    info={**(info or {}), "preset": preset})
     return ckpt, now

@@ -1,5 +1,8 @@
-"""The CLI end to end through Typer's runner: the pipeline on a tiny synthetic world, then the single
-commands on its outputs, and bad inputs that must fail with a clear message (exit code 2)."""
+"""The CLI end to end through Typer's runner: the whole pipeline on a tiny synthetic world (synth -> extract ->
+build-vocab -> cache-metrics -> cache-features -> train (a few steps of a tiny model, `cddrive train` in a child
+process) -> eval), a rerun that reuses every finished stage, `cddrive eval` of the trained checkpoint, `cddrive
+ablate` training and evaluating its runs for real, the single commands on the outputs, and bad inputs that must
+fail with a clear message (exit code 2)."""
 from __future__ import annotations
 
 import json
@@ -10,23 +13,31 @@ import pytest
 from typer.testing import CliRunner
 
 from cddrive_cli.app import app
+from pipelines.core.executors import ExecutorConfig
+from pipelines.train.runs import dump_toml
+from pipelines.train.toy import TINY_MODEL
 
 runner = CliRunner()
+TRAIN = {"preset": "synth-small", "epochs": 1, "batch_size": 4, "max_steps": 2, "num_workers": 0,
+         "plot_every_epochs": 0, "val_max_scenes": 4, "model": TINY_MODEL}
 TOML = """
 [pipeline]
 out_dir = "{out}"
 executor = "serial"
+eval_agents = ["cddrive", "constant-velocity", "vocab-oracle"]
 [synth]
 logs = 3
 frames_per_log = 18
 maps = 1
 seed = 3
-lidar = false
+lidar = true
 test_fraction = 0.34
 [build_vocab]
 k = 6
 draw_png = true
-"""
+[eval]
+bootstrap = {{ resamples = 50 }}
+""" + dump_toml({"train": TRAIN})
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +63,17 @@ def test_pipeline_writes_every_stage_and_prints_tables(pipeline_out):
     assert {"token", "vocab_index", "no_at_fault_collisions", "ego_progress", "score"} <= set(targets.column_names)
     assert "min-ADE" in text and "upper bound" in text
     assert (out / "targets_v2" / "upper_bound.csv").is_file()
+    assert (out / "targets_v2_test" / "manifest.json").is_file()
+    for split in ("synth_train", "synth_test"):
+        assert (out / "features" / split / "manifest.json").is_file()
+    run = out / "runs" / "cddrive"
+    assert (run / "last.pt").is_file() and json.loads((run / "train.done.json").read_text())["finished"]
+    steps = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["step"] for r in steps) == 2
+    table = (out / "eval" / "table.md").read_text()
+    for agent in ("cddrive", "constant-velocity", "vocab-oracle"):
+        assert agent in table and (out / "eval" / agent / "scores.csv").is_file()
+    assert "EPDMS" in text and "cddrive" in text
 
 
 def test_pipeline_rerun_reuses_the_world(pipeline_out, tmp_path):
@@ -59,10 +81,81 @@ def test_pipeline_rerun_reuses_the_world(pipeline_out, tmp_path):
     cfg = tmp_path / "p.toml"
     cfg.write_text(TOML.format(out=out))
     before = (out / "world" / "manifest.json").stat().st_mtime_ns
+    ckpt_before = (out / "runs" / "cddrive" / "last.pt").stat().st_mtime_ns
     result = runner.invoke(app, ["pipeline", "--config", str(cfg)])
     assert result.exit_code == 0, result.output
     assert "reusing the world" in result.output
     assert (out / "world" / "manifest.json").stat().st_mtime_ns == before
+    assert "reusing the finished run" in result.output and "reused finished evaluations" in result.output
+    assert (out / "runs" / "cddrive" / "last.pt").stat().st_mtime_ns == ckpt_before
+
+
+def test_eval_of_the_trained_checkpoint(pipeline_out, tmp_path):
+    out, _ = pipeline_out
+    common = ["eval", "--split", "synth_test", "--data-root", str(out / "world"), "--executor", "serial",
+              "--bootstrap", "20", "--cache-dir", str(out / "metric_cache_v2_test")]
+    ckpt = str(out / "runs" / "cddrive" / "last.pt")
+    feats = str(out / "features" / "synth_test")
+    res = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "u")])
+    assert res.exit_code == 0, res.output
+    uni = pq.read_table(tmp_path / "u" / "candidates.parquet").to_pydict()
+    n = len(set(uni["token"]))
+    assert n > 0 and len(uni["token"]) == n * 12 and set(uni["source"]) == {0, 1}     # K + K = 12 candidates
+    # the same scene gets the same plan in another run (seeded per token), the variant is passed to the planner
+    again = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "u2"),
+                                "--batch-size", "1"])
+    assert again.exit_code == 0, again.output
+    assert (tmp_path / "u" / "scores.csv").read_text() == (tmp_path / "u2" / "scores.csv").read_text()
+    res = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "r"),
+                              "--candidate-set", "refined", "--num-candidates", "3"])
+    assert res.exit_code == 0, res.output
+    sub = pq.read_table(tmp_path / "r" / "candidates.parquet").to_pydict()
+    assert set(sub["source"]) == {1} and len(set(sub["anchor"])) == 3 and len(sub["token"]) == n * 3
+    # mismatches: another benchmark version, a store of another split
+    res = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "v1"),
+                              "--benchmark", "v1"])
+    assert res.exit_code == 2 and "trained on v2 PDM targets" in " ".join(res.output.split())
+    res = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", str(out / "features" / "synth_train"),
+                              "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "have no cached features" in " ".join(res.output.split())
+
+
+def test_ablate_trains_and_evaluates_its_runs(pipeline_out, tmp_path):
+    """`cddrive ablate` on the pipeline's stores: real `cddrive train` runs (in this process, through the CLI),
+    real checkpoints evaluated, the tables written; a rerun reuses everything."""
+    from pipelines.evaluate import ablate
+    from pipelines.scenes.filters import resolve_split
+    out, _ = pipeline_out
+    base = tmp_path / "base.toml"
+    base.write_text(dump_toml({"train": {k: v for k, v in TRAIN.items() if k != "preset"}}))
+    cfg = ablate.ablate_config({
+        "benchmark": "v2", "split": "synth_test", "features": str(out / "features" / "synth_test"),
+        "train_features": str(out / "features" / "synth_train"), "val_features": str(out / "features" / "synth_test"),
+        "train_config": str(base), "bootstrap": {"resamples": 20}, "baselines": ["constant-velocity"],
+        "runs": [{"name": "cddrive"}, {"name": "regression", "train": {"refiner": "regression"}},
+                 {"name": "ego-status-mlp", "preset": "ego-status-mlp", "train": {"epochs": 1}}]})
+    calls = []
+
+    def trainer(config_path, preset, resume):
+        calls.append(preset)
+        res = runner.invoke(app, ["train", "--config", str(config_path), "--preset", preset]
+                            + (["--resume"] if resume else []))
+        assert res.exit_code == 0, res.output
+
+    split = resolve_split("synth_test", out / "world")
+    kw = dict(trainer=trainer, cache_dir=out / "metric_cache_v2_test",
+              executor=ExecutorConfig("serial"))
+    res = ablate.run_ablate(cfg, split, out / "world" / "maps", tmp_path / "abl", **kw)
+    assert calls == ["synth-small", "synth-small", "ego-status-mlp"]
+    assert {"table5_refiner", "table_ade", "table_baselines"} <= set(res.tables)
+    base_rows = [r.labels[0] for r in res.tables["table_baselines"].rows]
+    assert base_rows[0] == "CdDrive (unified)" and "Ego-status MLP" in base_rows and "Constant velocity" in base_rows
+    mlp = json.loads((tmp_path / "abl" / "runs" / "ego-status-mlp" / "seed0" / "config.json").read_text())
+    assert mlp["model"]["kind"] == "ego_status_mlp" and mlp["epochs"] == 1
+    reg = json.loads((tmp_path / "abl" / "runs" / "regression" / "seed0" / "config.json").read_text())
+    assert reg["model"]["refiner"] == "regression"
+    again = ablate.run_ablate(cfg, split, out / "world" / "maps", tmp_path / "abl", **kw)
+    assert len(calls) == 3 and not again.trained and not again.evaluated
 
 
 def test_score_command_on_the_world(pipeline_out, tmp_path):
