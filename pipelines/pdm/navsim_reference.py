@@ -159,7 +159,7 @@ class NavsimReference:
 
 def transfuser_reference(frame_dicts: list[dict[str, Any]], sensor_blobs_path: str | Path, maps_root: str | Path,
                          *, cameras: bool = True, num_history_frames: int = 4, num_future_frames: int = 10,
-                         wote_future_ego: np.ndarray | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+                         wote_future_ego: np.ndarray | None = None, with_agent_input: bool = False) -> tuple:
     """NAVSIM's TransfuserFeatureBuilder features and TransfuserTargetBuilder targets of one scene (its window of
     frame dicts, history first), loading the current frame's LiDAR (and CAM_L0/F0/R0) from `sensor_blobs_path`.
     `maps_root` must be writable (see `writable_maps_root`); it is set as NUPLAN_MAPS_ROOT.
@@ -171,7 +171,8 @@ def transfuser_reference(frame_dicts: list[dict[str, Any]], sensor_blobs_path: s
 
     Returns:
         (features, targets): NAVSIM's dicts of torch tensors (camera_feature, lidar_feature, status_feature;
-        trajectory, agent_states, agent_labels, bev_semantic_map[, the two WoTE maps]).
+        trajectory, agent_states, agent_labels, bev_semantic_map[, the two WoTE maps]); with
+        `with_agent_input`, (features, targets, the scene's AgentInput).
     """
     os.environ["NUPLAN_MAPS_ROOT"] = str(maps_root)
     from navsim.agents.transfuser.transfuser_config import TransfuserConfig
@@ -207,7 +208,7 @@ def transfuser_reference(frame_dicts: list[dict[str, Any]], sensor_blobs_path: s
     if wote_future_ego is not None:
         targets.update(_wote_maps(scene, target_builder, targets, np.asarray(wote_future_ego, dtype=np.float64),
                                   num_history_frames))
-    return features, targets
+    return (features, targets, agent_input) if with_agent_input else (features, targets)
 
 
 def _wote_maps(scene, builder, targets, future_ego: np.ndarray, num_history_frames: int) -> dict[str, Any]:

@@ -3,7 +3,8 @@ LiDAR and camera files written here) and on synthetic-world scenes (LiDAR from t
 
 Needs `navsim` importable (run with `-m navsim` in an environment with upstream NAVSIM, e.g.
 /work/ref/run-navsim-tests.sh <worktree> v2 tests/features); skipped otherwise. Compared per scene: camera
-tensor, LiDAR histogram, status vector, trajectory, agent states and labels (all identical), and the BEV
+tensor, LiDAR histogram, status vector (of the store and of the NAVSIM adapter's PlannerInputs built from
+NAVSIM's own AgentInput), trajectory, agent states and labels (all identical), and the BEV
 semantic map (classes 0-6; pixels under WoTE's ego box, class 7, are not in NAVSIM's map and are left out),
 and WoTE's two 8-class maps (current with the ego box, future of the sampled entry) composed from NAVSIM's
 builder the way WoTE_targets.py composes them (every pixel).
@@ -17,6 +18,7 @@ import torch
 from feature_world import SERIAL, TOKENS, make_world, vocabulary
 from pipelines.features.config import FeatureConfig
 from pipelines.features.dataset import FeatureDataset, collate_features
+from pipelines.features.navsim_inputs import planner_inputs_from_agent_input
 from pipelines.features.stage import FeatureStageConfig, cache_features
 
 pytestmark = pytest.mark.navsim
@@ -61,14 +63,17 @@ def _compare(store_dir, data_root, split, maps_root, cameras, vocab):
             if token not in where:
                 continue
             anchor = vocab[ds[where[token]].future_anchor, 7]
-            feats, targets = transfuser_reference(frames[start:start + 14], data_root / "sensor_blobs" /
-                                                  split.data_split, maps_root, cameras=cameras,
-                                                  wote_future_ego=anchor)
+            feats, targets, agent_input = transfuser_reference(frames[start:start + 14], data_root / "sensor_blobs" /
+                                                               split.data_split, maps_root, cameras=cameras,
+                                                               wote_future_ego=anchor, with_agent_input=True)
             batch = collate_features([ds[where[token]]])
-            assert torch.equal(batch.inputs.lidar[0], feats["lidar_feature"]), token
-            assert torch.equal(batch.inputs.status[0], feats["status_feature"]), token
-            if cameras:
-                assert torch.equal(batch.inputs.camera[0], feats["camera_feature"]), token
+            # the NAVSIM adapter's inputs (built from NAVSIM's AgentInput) and the store's are NAVSIM's tensors
+            adapter = planner_inputs_from_agent_input(agent_input, cameras=cameras)
+            for inputs in (batch.inputs, adapter):
+                assert torch.equal(inputs.lidar[0], feats["lidar_feature"]), token
+                assert torch.equal(inputs.status[0], feats["status_feature"]), token
+                if cameras:
+                    assert torch.equal(inputs.camera[0], feats["camera_feature"]), token
             np.testing.assert_allclose(ds[where[token]].trajectory, targets["trajectory"].numpy(), rtol=0, atol=1e-9)
             assert torch.equal(batch.targets.agent_states[0], targets["agent_states"]), token
             assert torch.equal(batch.targets.agent_valid[0], targets["agent_labels"]), token
