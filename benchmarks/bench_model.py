@@ -125,7 +125,7 @@ def online_targets_cost(batch: int, steps: int) -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as tmp:
         ctxs = [make_context(SceneSpec(token=f"toy{i:06d}", speed_mps=3.0 + i % 7)) for i in range(n)]
         store.write_shard(Path(tmp) / "cache", "log_a", ctxs)
-        store.write_cache_manifest(Path(tmp) / "cache", "v2", None)
+        store.write_cache_manifest(Path(tmp) / "cache", "v2", None, pdm_closed_memory="per-scene")
         data = TrainData(V2(), None, base.collate, base.vocabulary, names, "v2", has_camera=False,
                          metric_cache=str(Path(tmp) / "cache"))
         for mode in ("vocab", "vocab+refined"):

@@ -31,6 +31,7 @@ from pipelines.core.executors import ExecutorConfig, run_tasks
 from pipelines.core.failures import FAILURES_NAME, Failure, read_failures, write_failures
 from pipelines.core.manifest import read_manifest, write_manifest
 from pipelines.core.progress import NullProgress, Progress
+from pipelines.pdm.config import TARGET_SUBSCORES
 from pipelines.pdm.stages import TARGETS_DIR, TARGETS_STAGE, check_pose_array, vocabulary_hash
 from pipelines.scenes.filters import SceneFilter, Split, log_windows, max_scene_tokens
 
@@ -80,18 +81,21 @@ def read_targets_info(targets_dir: str | Path, vocab_sha256: str, num_entries: i
             f"targets {targets_dir} were made from vocabulary {have} (K = {manifest.dims.get('K')})",
             expected=f"targets of the vocabulary given here ({vocab_sha256}, K = {num_entries})",
             fix="pass the --vocab that `cddrive cache-metrics` used, or rerun cache-metrics with this vocabulary")
+    benchmark = str(manifest.dims.get("benchmark"))
+    if benchmark not in TARGET_SUBSCORES:
+        raise DataFormatError(f"targets {targets_dir} record benchmark {benchmark!r}", expected="v1 or v2")
+    names = TARGET_SUBSCORES[benchmark]  # the sub-scores only (not progress_m, score, the unstable bitmask ...)
     files = sorted((targets_dir / TARGETS_DIR).glob("*.parquet"))
-    names: tuple[str, ...] | None = None
-    for f in files:
-        cols = tuple(c for c in pq.read_schema(f).names if c not in ("token", "vocab_index"))
-        if cols and pq.read_metadata(f).num_rows:
-            names = cols
-            break
-    if names is None:
+    cols = next((pq.read_schema(f).names for f in files if pq.read_metadata(f).num_rows), None)
+    if cols is None:
         raise MissingDataError(f"no target rows under {targets_dir / TARGETS_DIR}",
                                fix="run `cddrive cache-metrics` on this split first")
+    if not set(names) <= set(cols):
+        raise DataFormatError(f"targets {targets_dir} have columns {cols}",
+                              expected=f"the {benchmark} sub-scores {list(names)}",
+                              fix="rerun `cddrive cache-metrics --overwrite` with this cddrive")
     dims = dict(manifest.dims)
-    return TargetsInfo(targets_dir, str(dims.get("benchmark")), num_entries, names, vocab_sha256,
+    return TargetsInfo(targets_dir, benchmark, num_entries, names, vocab_sha256,
                        {"stage": manifest.stage, "config_hash": manifest.config_hash, "dims": dims,
                         "counts": manifest.counts})
 

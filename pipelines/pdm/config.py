@@ -229,6 +229,18 @@ V2_CONFIG = PDMConfig(
 
 _CONFIGS = {"v1": V1_CONFIG, "v2": V2_CONFIG}
 
+#: The per-entry PDM sub-scores of `cddrive cache-metrics` targets (what the planner's sim heads learn), by
+#: NAVSIM's result field names in the order of NAVSIM's CSV. Not among them: v2's two-frame extended comfort
+#: (it compares a scene's trajectory with the previous scene's, not a property of one entry), and the other
+#: target columns (progress_m, multiplicative_metrics_prod, score, score_unfiltered, the `unstable` bitmask).
+TARGET_SUBSCORES = {
+    "v1": ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound",
+           "comfort", "driving_direction_compliance"),
+    "v2": ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+           "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+           "history_comfort"),
+}
+
 
 def get_config(version: str) -> PDMConfig:
     """The frozen config of a benchmark version.

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..core.errors import ConfigError
+from ..pdm.config import TARGET_SUBSCORES
 
 MODEL_KINDS = ("cddrive", "ego_status_mlp")
 CANDIDATE_SETS = ("vocab", "refined", "unified")
@@ -195,12 +196,7 @@ def default_metric_weight(name: str, names: tuple[str, ...] = ()) -> float:
 
 
 def metric_names_for(version: str) -> tuple[str, ...]:
-    """The sub-scores of `cddrive cache-metrics` targets of a benchmark version, in their file order."""
-    if version == "v1":
-        return ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
-                "time_to_collision_within_bound", "comfort", "driving_direction_compliance")
-    if version == "v2":
-        return ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-                "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
-                "history_comfort")
-    raise ConfigError(f"benchmark version {version!r}", expected="v1 or v2")
+    """The sub-scores of `cddrive cache-metrics` targets of a benchmark version (pipelines.pdm.config)."""
+    if version not in TARGET_SUBSCORES:
+        raise ConfigError(f"benchmark version {version!r}", expected="v1 or v2")
+    return TARGET_SUBSCORES[version]

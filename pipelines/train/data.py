@@ -76,6 +76,7 @@ def load_feature_data(features: str | Path | None, val_features: str | Path | No
     """
     from ..core.errors import ManifestMismatchError, MissingDataError
     from ..core.manifest import read_manifest
+    from ..pdm.config import TARGET_SUBSCORES
     if features is None:
         raise MissingDataError("no training features given",
                                fix="pass --features DIR (the output of `cddrive cache-features`), or --toy-scenes N "
@@ -89,6 +90,11 @@ def load_feature_data(features: str | Path | None, val_features: str | Path | No
     train = FeatureDataset(features)
     val = FeatureDataset(val_features) if val_features is not None else None
     dims = train.manifest.dims
+    subscores = TARGET_SUBSCORES.get(str(dims.get("benchmark")), ())
+    if not train.metric_names or not set(train.metric_names) <= set(subscores):
+        raise ManifestMismatchError(f"feature store {features} holds PDM columns {list(train.metric_names)}",
+                                    expected=f"the {dims.get('benchmark')} sub-scores {list(subscores)}",
+                                    fix="rebuild it with this cddrive: `cddrive cache-features ... --overwrite`")
     if vocabulary is None:
         raise MissingDataError(f"no vocabulary for the store {features}", fix="pass --vocab FILE")
     vocabulary = np.asarray(vocabulary, dtype=np.float32)

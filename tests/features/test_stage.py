@@ -18,6 +18,7 @@ from pipelines.features.batch import FeatureBatch
 from pipelines.features.config import FeatureConfig
 from pipelines.features.dataset import FeatureDataset, collate_features, feature_loader
 from pipelines.features.stage import FeatureStageConfig, cache_features
+from pipelines.pdm.config import TARGET_SUBSCORES
 from pipelines.pdm.stages import read_targets
 from pipelines.scenes.logs import read_log
 from pipelines.scenes.pcd import read_pcd
@@ -43,8 +44,8 @@ def test_store_holds_the_scenes_inputs_and_targets(world, store):
     ds = FeatureDataset(out)
     assert sorted(ds.tokens) == sorted(TOKENS) and ds.num_entries == 4 and not ds.has_cameras
     table = read_targets(targets)
-    names = [c for c in table.column_names if c not in ("token", "vocab_index")]
-    assert list(ds.metric_names) == names
+    names = list(TARGET_SUBSCORES["v2"])   # the sub-scores only: not progress_m, the scores or the unstable bitmask
+    assert list(ds.metric_names) == names and {"progress_m", "score", "unstable"} <= set(table.column_names)
     from vocab.extract import ExtractConfig, run_extract
     from vocab.trajectories import read_trajectories
     run_extract(split, root / "expert.parquet", ExtractConfig(), executor=SERIAL)

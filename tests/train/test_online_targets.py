@@ -25,7 +25,7 @@ from pipelines.train.toy import tiny_train_overrides, toy_data  # noqa: E402
 def _cache(tmp_path, tokens):
     ctxs = [make_context(SceneSpec(token=t, speed_mps=4.0 + i)) for i, t in enumerate(tokens)]
     store.write_shard(tmp_path / "cache", "log_a", ctxs)
-    store.write_cache_manifest(tmp_path / "cache", "v2", None)
+    store.write_cache_manifest(tmp_path / "cache", "v2", None, pdm_closed_memory="per-scene")
     return tmp_path / "cache", ctxs
 
 
