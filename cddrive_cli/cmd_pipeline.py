@@ -6,8 +6,10 @@ the files the next one reads (the same stage functions the single commands call;
 train` in a child process, under `[pipeline] train_launcher` such as torchrun). A rerun reuses what is
 finished: the world when its config matches, metric-cache, target and feature shards already written, a
 finished training run of the same config and data (an interrupted one is resumed), and finished
-evaluations of the same checkpoint; extract and build-vocab take seconds and are redone
-(deterministically). `--fresh` redoes everything; `[pipeline] until` stops after a stage.
+evaluations of the same checkpoint, and an interrupted world generation resumes; extract and
+build-vocab take seconds and are redone (deterministically). `--fresh` redoes everything; `[pipeline]
+until` stops after a stage. The exit code follows the single commands' rule: 3 when a stage had more
+failures than `max_failures` allows (checked once the stages have run).
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import typer
 from pipelines.core.config import config_hash, layer_config, read_toml
 from pipelines.core.errors import CddriveError, ConfigError
 from pipelines.core.executors import ExecutorConfig
+from pipelines.core.failures import FailureBudget
 from pipelines.core.manifest import read_manifest
 from pipelines.evaluate.compare import EVAL_DONE, compare_agents
 from pipelines.evaluate.loop import EvalConfig
@@ -37,7 +40,7 @@ from vocab.extract import ExtractConfig, run_extract
 
 from .cmd_build_vocab import render_build_vocab
 from .cmd_cache_metrics import render_targets
-from .console import RichProgress, err, handle_errors, out, print_failures, render_table
+from .console import RichProgress, err, exit_on_failures, handle_errors, out, print_failures, render_table
 
 STAGES = ("synth", "extract", "build-vocab", "cache-metrics", "cache-features", "train", "eval")
 #: the agents the eval stage can run from the pipeline's own outputs
@@ -52,7 +55,8 @@ class PipelineConfig:
     sharded stages run; benchmark: v1 or v2 targets and evaluation; until: the last stage to run;
     train_launcher: command prefix of the training process (e.g. ["torchrun", "--nproc_per_node", "2"]:
     both cores of a CPU machine, one thread each); eval_agents: the agents of the final table (cddrive =
-    the planner trained here; the first row is the reference of the paired differences)."""
+    the planner trained here; the first row is the reference of the paired differences); max_failures:
+    failed items a stage may have before the exit code is 3 (a count, or a share such as "2%")."""
 
     out_dir: str = "out/synth"
     data_root: str | None = None
@@ -65,6 +69,7 @@ class PipelineConfig:
     until: str = "eval"
     train_launcher: tuple[str, ...] = ()
     eval_agents: tuple[str, ...] = ("cddrive", "constant-velocity", "vocab-oracle")
+    max_failures: str = "0"
 
     def __post_init__(self) -> None:
         if self.until not in STAGES:
@@ -89,7 +94,8 @@ def _reuse_world(root: Path, cfg: SynthConfig) -> bool:
 
 
 @app.command("pipeline")
-@handle_errors
+@handle_errors(on_interrupt="finished stages, world logs, metric-cache / target / feature shards and the last "
+                            "training checkpoint are kept; rerun the same command to resume")
 def pipeline(
     config: Path = typer.Option(..., "--config", help="Pipeline TOML ([pipeline], [synth], [extract], [build_vocab], "
                                                       "[cache_metrics], [cache_features], [train], [eval] sections); "
@@ -100,11 +106,25 @@ def pipeline(
                                                               "[pipeline.until, else eval]."),
     fresh: bool = typer.Option(False, "--fresh", help="Redo every stage (the world, metric caches, targets, "
                                                       "features, training, evaluations) instead of reusing outputs."),
+    max_failures: Optional[str] = typer.Option(None, "--max-failures", help="Failed items a stage may have and "
+                                                                            "still exit 0: a count or a share (2%) "
+                                                                            "[pipeline.max_failures, else 0]."),
 ) -> None:
     """Run the chain and print the coverage, upper-bound and evaluation tables (the last with 95% intervals)."""
     toml = read_toml(config)
     pcfg = layer_config(PipelineConfig, toml.get("pipeline"), {"out_dir": str(out_dir) if out_dir else None,
-                                                               "workers": workers, "until": until})
+                                                               "workers": workers, "until": until,
+                                                               "max_failures": max_failures})
+    budget = FailureBudget.parse(pcfg.max_failures)
+    checks: list[tuple[int, int, str]] = []  # (failed, attempted, what) per stage
+    _run_stages(config, toml, pcfg, fresh, checks)
+    for n_failed, n_attempted, what in checks:
+        exit_on_failures(n_failed, n_attempted, budget, what)
+
+
+def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
+                checks: list[tuple[int, int, str]]) -> None:
+    """The stages up to `pcfg.until`; appends (failed, attempted, what) of each sharded stage to `checks`."""
     executor = ExecutorConfig(kind=pcfg.executor, workers=pcfg.workers)
     base = Path(pcfg.out_dir)
     last = STAGES.index(pcfg.until) + 1
@@ -117,8 +137,12 @@ def pipeline(
             err.print(f"[1{n}] synth: reusing the world in {root} (same config)")
         else:
             err.print(f"[1{n}] synth: {scfg.logs} logs x {scfg.frames_per_log} frames -> {root}")
-            summary = generate_world(scfg, root, executor, RichProgress("logs"), overwrite=True)
+            summary = generate_world(scfg, root, executor, RichProgress("logs"), overwrite=True, resume=not fresh)
+            if summary["resumed_logs"]:
+                err.print(f"      resumed an interrupted run: {summary['resumed_logs']} logs were already done")
             print_failures(summary["failures"], root / "failures.parquet")
+            checks.append((len(summary["failures"]), summary["counts"]["logs"] + len(summary["failures"]),
+                           "synthetic logs"))
         maps_root = root / "maps"
     else:
         root = Path(pcfg.data_root)
@@ -133,6 +157,7 @@ def pipeline(
     ecfg = layer_config(ExtractConfig, toml.get("extract"))
     extracted = run_extract(vocab_split, expert, ecfg, executor=executor, progress=RichProgress("logs"))
     print_failures(list(extracted.failures), extracted.failures_path)
+    checks.append((len(extracted.failures), extracted.n_scenes + len(extracted.failures), "extracted scenes"))
     out.print(f"expert trajectories: {extracted.n_scenes} scenes from {extracted.n_logs} logs -> {expert}")
     if last == 2:
         return
@@ -161,6 +186,7 @@ def pipeline(
                                 executor=executor, progress=RichProgress(unit="logs"),
                                 vocab_source=str(built.vocabulary_path))
         render_targets(targets, split.name, v)
+        checks.append((len(targets.failures), targets.n_scenes + len(targets.failures), f"{split.name} metric targets"))
     if last == 4:
         return
 
@@ -174,6 +200,8 @@ def pipeline(
                                      vocab_interval_s=built.vocabulary.interval_s,
                                      vocab_source=str(built.vocabulary_path))
         print_failures(built_store.failures, built_store.failures_path)
+        checks.append((len(built_store.failures), built_store.n_scenes + len(built_store.failures),
+                       f"{split.name} feature scenes"))
         out.print(f"feature store: {built_store.n_scenes} scenes ({built_store.n_shards_built} shards built, "
                   f"{built_store.n_shards_reused} reused, cameras {'on' if built_store.cameras else 'off'}) "
                   f"-> {stores[role]}")

@@ -9,45 +9,13 @@ import json
 
 import numpy as np
 import pyarrow.parquet as pq
-import pytest
 from typer.testing import CliRunner
 
 from cddrive_cli.app import app
 from pipelines.core.executors import ExecutorConfig
 from pipelines.train.runs import dump_toml
-from pipelines.train.toy import TINY_MODEL
 
 runner = CliRunner()
-TRAIN = {"preset": "synth-small", "epochs": 1, "batch_size": 4, "max_steps": 2, "num_workers": 0,
-         "plot_every_epochs": 0, "val_max_scenes": 4, "model": TINY_MODEL}
-TOML = """
-[pipeline]
-out_dir = "{out}"
-executor = "serial"
-eval_agents = ["cddrive", "constant-velocity", "vocab-oracle"]
-[synth]
-logs = 3
-frames_per_log = 18
-maps = 1
-seed = 3
-lidar = true
-test_fraction = 0.34
-[build_vocab]
-k = 6
-draw_png = true
-[eval]
-bootstrap = {{ resamples = 50 }}
-""" + dump_toml({"train": TRAIN})
-
-
-@pytest.fixture(scope="module")
-def pipeline_out(tmp_path_factory):
-    base = tmp_path_factory.mktemp("pipe")
-    cfg = base / "p.toml"
-    cfg.write_text(TOML.format(out=base / "out"))
-    result = runner.invoke(app, ["pipeline", "--config", str(cfg)])
-    assert result.exit_code == 0, result.output
-    return base / "out", result.output
 
 
 def test_pipeline_writes_every_stage_and_prints_tables(pipeline_out):
@@ -76,10 +44,10 @@ def test_pipeline_writes_every_stage_and_prints_tables(pipeline_out):
     assert "EPDMS" in text and "cddrive" in text
 
 
-def test_pipeline_rerun_reuses_the_world(pipeline_out, tmp_path):
+def test_pipeline_rerun_reuses_the_world(pipeline_out, pipeline_toml, tmp_path):
     out, _ = pipeline_out
     cfg = tmp_path / "p.toml"
-    cfg.write_text(TOML.format(out=out))
+    cfg.write_text(pipeline_toml.format(out=out))
     before = (out / "world" / "manifest.json").stat().st_mtime_ns
     ckpt_before = (out / "runs" / "cddrive" / "last.pt").stat().st_mtime_ns
     result = runner.invoke(app, ["pipeline", "--config", str(cfg)])
@@ -120,14 +88,14 @@ def test_eval_of_the_trained_checkpoint(pipeline_out, tmp_path):
     assert res.exit_code == 2 and "have no cached features" in " ".join(res.output.split())
 
 
-def test_ablate_trains_and_evaluates_its_runs(pipeline_out, tmp_path):
+def test_ablate_trains_and_evaluates_its_runs(pipeline_out, pipeline_train, tmp_path):
     """`cddrive ablate` on the pipeline's stores: real `cddrive train` runs (in this process, through the CLI),
     real checkpoints evaluated, the tables written; a rerun reuses everything."""
     from pipelines.evaluate import ablate
     from pipelines.scenes.filters import resolve_split
     out, _ = pipeline_out
     base = tmp_path / "base.toml"
-    base.write_text(dump_toml({"train": {k: v for k, v in TRAIN.items() if k != "preset"}}))
+    base.write_text(dump_toml({"train": {k: v for k, v in pipeline_train.items() if k != "preset"}}))
     cfg = ablate.ablate_config({
         "benchmark": "v2", "split": "synth_test", "features": str(out / "features" / "synth_test"),
         "train_features": str(out / "features" / "synth_train"), "val_features": str(out / "features" / "synth_test"),

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from eval_doubles import SERIAL, DoublePlanner, features_for, straight_vocabulary
+from pipelines.core.errors import MissingMapError
 from pipelines.core.failures import read_failures
 from pipelines.core.geometry import local_to_global
 from pipelines.evaluate.agents import (ConstantVelocityAgent, HumanAgent, PDMClosedAgent, PlannerAgent,
@@ -202,13 +203,12 @@ def test_single_output_contract():
     assert torch.equal(out.trajectory, out.candidates[:, 0])
 
 
-def test_scenes_that_cannot_be_cached_are_invalid_rows(world, test_split, tmp_path):
+def test_no_scene_that_can_be_cached_is_the_cache_error(world, test_split, tmp_path):
+    """As every sharded command: when no scene of the split can be cached, the first failure is the error."""
     no_maps = tmp_path / "no_maps"
     no_maps.mkdir()
-    res = run_eval(test_split, no_maps, tmp_path / "cache", tmp_path / "out", ConstantVelocityAgent(), CFG["v2"],
-                   executor=SERIAL)
-    assert res.n_scenes == 10 and res.n_invalid == 10 and res.n_planned == 0
-    scores = read_scores_csv(res.out_dir / "scores.csv")
-    assert not scores.valid.any() and np.isnan(scores.column("score")).all()
-    assert all(f.error_type == "MissingMapError" for f in read_failures(res.out_dir / "failures.parquet"))
-    assert "10 invalid" in (res.out_dir / "table.md").read_text()
+    with pytest.raises(MissingMapError, match="nuplan-maps-v1.0.json"):
+        run_eval(test_split, no_maps, tmp_path / "cache", tmp_path / "out", ConstantVelocityAgent(), CFG["v2"],
+                 executor=SERIAL)
+    failures = read_failures(tmp_path / "cache" / "failures.parquet")
+    assert len(failures) == 10 and all(f.error_type == "MissingMapError" for f in failures)
