@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pyarrow.csv as pcsv
 import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
@@ -73,7 +74,12 @@ def test_eval_of_the_trained_checkpoint(pipeline_out, tmp_path):
     again = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "u2"),
                                 "--batch-size", "1"])
     assert again.exit_code == 0, again.output
-    assert (tmp_path / "u" / "scores.csv").read_text() == (tmp_path / "u2" / "scores.csv").read_text()
+    # (batch 1 and batch 32 differ in float32 rounding only: plans agree to ~1e-7 m, scores to ~1e-7)
+    first, second = (pcsv.read_csv(tmp_path / d / "scores.csv").to_pydict() for d in ("u", "u2"))
+    assert first.keys() == second.keys() and first["token"] == second["token"] and first["valid"] == second["valid"]
+    for name in set(first) - {"token", "valid"}:
+        np.testing.assert_allclose(np.array(first[name], dtype=float), np.array(second[name], dtype=float),
+                                   atol=1e-6, rtol=0, err_msg=name)
     res = runner.invoke(app, [*common, "--checkpoint", ckpt, "--features", feats, "--out", str(tmp_path / "r"),
                               "--candidate-set", "refined", "--num-candidates", "3"])
     assert res.exit_code == 0, res.output
