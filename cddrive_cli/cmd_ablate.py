@@ -11,6 +11,7 @@ from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.evaluate.ablate import ablate_config, run_ablate
 from pipelines.evaluate.tables import display_rows, table_note
+from pipelines.pdm.stages import MetricCacheStageConfig, default_cache_dir
 from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.vocabulary import load_vocabulary
@@ -28,7 +29,8 @@ def ablate_cmd(
     out_dir: Path = typer.Option(..., "--out", help="Output directory (runs/, evals/, tables/, ablations.md)."),
     benchmark: Optional[str] = typer.Option(None, "--benchmark", help="v1 or v2 [the file's, else v1]."),
     device: Optional[str] = typer.Option(None, "--device", help="Evaluation device: cpu, cuda or auto."),
-    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache of the evaluated split."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache of the evaluated split [the "
+                                                                            "one every command shares]."),
     data_root: Optional[Path] = opt.DATA_ROOT,
     maps_root: Optional[Path] = opt.MAPS_ROOT,
     splits_dir: Optional[Path] = opt.SPLITS_DIR,
@@ -44,6 +46,7 @@ def ablate_cmd(
     paths = DataPaths.resolve(data_root, maps_root, splits_dir)
     split = resolve_split(cfg.split, paths.data_root, paths.splits_dir)
     vocabulary = load_vocabulary(cfg.vocab).poses if cfg.vocab else None
+    cache_dir = cache_dir or default_cache_dir(split, paths.maps_root, MetricCacheStageConfig(cfg.benchmark))
     result = run_ablate(cfg, split, paths.maps_root, out_dir, vocabulary=vocabulary, cache_dir=cache_dir,
                         executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
                         progress=RichProgress(unit="scenes"))

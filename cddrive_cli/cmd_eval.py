@@ -13,6 +13,7 @@ from pipelines.evaluate.agents import AGENT_NAMES
 from pipelines.evaluate.loop import EvalConfig, EvalResult, run_eval
 from pipelines.evaluate.sources import AgentSpec, build_agent, open_feature_source
 from pipelines.evaluate.tables import display_rows, table_note
+from pipelines.pdm.stages import MetricCacheStageConfig, default_cache_dir
 from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.vocabulary import load_vocabulary
@@ -21,11 +22,6 @@ from . import options as opt
 from .console import RichProgress, handle_errors, out, print_failures, render_table
 
 app = typer.Typer()
-
-
-def default_cache_dir(out_dir: Path, split: str, benchmark: str) -> Path:
-    """One metric cache per split and version, shared by the agents evaluated beside each other."""
-    return out_dir.parent / f"metric_cache_{Path(split).stem}_{benchmark}"
 
 
 @app.command("eval")
@@ -43,8 +39,8 @@ def eval_cmd(
     vocab: Optional[Path] = typer.Option(None, "--vocab", help="Vocabulary .npy (vocab-oracle; checked against "
                                                                "a planner's)."),
     benchmark: Optional[str] = typer.Option(None, "--benchmark", help="v1 (PDMS) or v2 (EPDMS one-stage) [v2]."),
-    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache of the split "
-                                                                       "[<out>/../metric_cache_<split>_<benchmark>]."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Metric cache of the split [the one "
+                                                                       "every command shares, under $CDDRIVE_CACHE_ROOT]."),
     name: Optional[str] = typer.Option(None, "--name", help="Row label in the table [the agent's name]."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:N or auto [cpu]."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Scenes per planner call [32]."),
@@ -92,7 +88,7 @@ def eval_cmd(
     vocabulary = load_vocabulary(vocab).poses if vocab is not None else None
     store = open_feature_source(features) if features is not None else None
     the_agent = build_agent(spec, cfg.benchmark, vocabulary=vocabulary, features=store)
-    cache_dir = cache_dir or default_cache_dir(out_dir, split, cfg.benchmark)
+    cache_dir = cache_dir or default_cache_dir(resolved, paths.maps_root, MetricCacheStageConfig(cfg.benchmark))
     result = run_eval(resolved, paths.maps_root, cache_dir, out_dir, the_agent, cfg, features=store,
                       executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
                       progress=RichProgress(unit="scenes"),

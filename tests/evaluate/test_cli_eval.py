@@ -7,7 +7,9 @@ from typer.testing import CliRunner
 from cddrive_cli.app import app
 from eval_doubles import DoublePlanner, features_for, straight_vocabulary
 from pipelines.evaluate import sources
+from pipelines.pdm.stages import MetricCacheStageConfig, default_cache_dir
 from pipelines.pdm.store import MetricCacheStore
+from pipelines.scenes.filters import resolve_split
 
 runner = CliRunner()
 
@@ -15,6 +17,12 @@ runner = CliRunner()
 def _run(world, tmp_path, *args):
     return runner.invoke(app, ["eval", "--split", "synth_test", "--data-root", str(world), "--executor", "serial",
                                "--bootstrap", "100", *args])
+
+
+def _shared_cache(world):
+    """The default metric cache of synth_test (v2) under the session's $CDDRIVE_CACHE_ROOT."""
+    split = resolve_split("synth_test", world)
+    return default_cache_dir(split, world / "maps", MetricCacheStageConfig("v2"))
 
 
 @pytest.fixture
@@ -26,12 +34,12 @@ def cli_cache(world, tmp_path_factory):
     return out
 
 
-def test_eval_constant_velocity_prints_the_table(cli_cache):
+def test_eval_constant_velocity_prints_the_table(world, cli_cache):
     out = cli_cache
     text = (out / "table.md").read_text()
     assert "constant-velocity" in text and "EPDMS" in text
     assert (out / "scores.csv").is_file() and (out / "manifest.json").is_file()
-    assert (out.parent / "metric_cache_synth_test_v2" / "manifest.json").is_file()
+    assert (_shared_cache(world) / "manifest.json").is_file()   # the cache every command finds
 
 
 @pytest.mark.parametrize("args,message", [
@@ -48,7 +56,7 @@ def test_bad_agent_flags(world, tmp_path, args, message):
 
 
 def test_checkpoint_and_features_mismatches(world, tmp_path, cli_cache, monkeypatch):
-    cache = cli_cache.parent / "metric_cache_synth_test_v2"
+    cache = _shared_cache(world)
     store = MetricCacheStore(cache, "v2")
     vocab = straight_vocabulary()
     planners = {"v1.pt": DoublePlanner(vocab, "v1"), "v2.pt": DoublePlanner(vocab, "v2"),
