@@ -33,7 +33,7 @@ def test_help_keeps_bracketed_words():
     assert "Number of logs [default 20]." in _flat(runner.invoke(app, ["synth", "--help"]).output)
     assert "v1 (PDMS) or v2 (EPDMS) [v2]." in _flat(runner.invoke(app, ["cache-metrics", "--help"]).output)
     text = _flat(runner.invoke(app, ["pipeline", "--help"]).output)
-    assert "([pipeline], [synth], [extract], [build_vocab], [cache_metrics] sections)" in text
+    assert "([pipeline], [synth], [extract], [build_vocab], [cache_metrics], [cache_features], [train], [eval] sections)" in text
     assert "its [extract] section sets defaults" in _flat(runner.invoke(app, ["extract", "--help"]).output)
 
 
