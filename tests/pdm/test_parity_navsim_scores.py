@@ -48,7 +48,8 @@ def world(tmp_path_factory):
     from pipelines.synth.stage import SynthConfig, generate_world
 
     root = tmp_path_factory.mktemp("world")
-    generate_world(SynthConfig(logs=LOGS, frames_per_log=FRAMES, maps=2, seed=SEED, lidar=False), root,
+    generate_world(SynthConfig(logs=LOGS, frames_per_log=FRAMES, maps=2, seed=SEED, lidar=False, cameras="none",
+                               nav_splits=False), root,
                    ExecutorConfig(kind="serial"))
     return root
 
