@@ -1,13 +1,13 @@
 """Procedural road networks for the synthetic world: lanes, connectors, roadblocks, intersections, lights.
 
-What it computes: a jittered grid of junctions joined by two-way roads (straight or curved cubic
-Beziers) with one to three lanes per direction (~3.5 m wide), four-way, T and L junctions with lane
+What it computes: a jittered grid of junctions joined by two-way roads (straight, or bowed away from the
+node-to-node line in between and running along it at the junctions) with one to three lanes per direction (~3.5 m wide), four-way, T and L junctions with lane
 connectors, signalised junctions (three or more arms) with two-phase signals (opposing approaches green
 together, left turns permissive: they yield to oncoming traffic; green, amber, all-red; cycle ~27-34 s, reds ~13-20 s,
 independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
-direction of one road, lanes are ordered left (index 0, next to the median) to right, a lane connector
+direction of one road (its polygon covers the lanes and the paved shoulder up to the kerb), lanes are ordered left (index 0, next to the median) to right, a lane connector
 joins the end of one lane (its exit lane) to the start of another (its entry lane), baselines run in
 the driving direction, and every fid is unique across all layers of a map.
 
@@ -44,9 +44,12 @@ class NetworkConfig:
     grid_nodes_x: int = 4
     grid_nodes_y: int = 3
     block_length_m: float = 160.0
-    jitter_m: float = 10.0
+    jitter_m: float = 6.0
     curved_road_probability: float = 0.4
-    max_bend_deg: float = 22.0
+    #: the steepest heading change of a curved road against its node-to-node chord (at both ends the road
+    #: runs along the chord, so that NAVSIM's TTC, which projects the ego along its heading, does not point
+    #: a car crossing a junction at the queue waiting on the far side)
+    max_bend_deg: float = 10.0
     edge_removal_probability: float = 0.15
     lane_width_m: float = 3.5
     lane_width_jitter_m: float = 0.2
@@ -335,10 +338,17 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
     for k, e in enumerate(edge_info):
         pa, pb = nodes[e["a"]], nodes[e["b"]]
         ang = np.arctan2(*(pb - pa)[::-1])
-        ua, ub = _unit(ang + e["bend"]), _unit(ang + np.pi - e["bend"])
+        # roads leave junctions along the node-to-node chord (so opposite arms line up and "straight" through
+        # a junction is straight) and curved roads bow away from it in between: a lateral offset
+        # amp * sin^2(pi u) along the chord, whose steepest heading change is the bend angle
+        ua, ub = _unit(ang), _unit(ang + np.pi)
         p0, p3 = pa + radius[e["a"]] * ua, pb + radius[e["b"]] * ub
-        kk = np.linalg.norm(p3 - p0) / 3.0
-        center = resample_polyline(cubic_bezier(p0, p0 + kk * ua, p3 + kk * ub, p3), config.sample_spacing_m)
+        chord = p3 - p0
+        length = float(np.linalg.norm(chord))
+        amp = length * np.tan(e["bend"]) / np.pi
+        u = np.linspace(0.0, 1.0, 400)[:, None]
+        raw = p0 + u * chord + amp * np.sin(np.pi * u) ** 2 * (np.array([-chord[1], chord[0]]) / length)
+        center = resample_polyline(raw, config.sample_spacing_m)
         s, hdg, _ = polyline_frame(center)
         n, w = e["n"], e["w"]
         speed = speed_for[n]
@@ -367,7 +377,14 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
         lanes[fwd[0]].oncoming_fid = bwd[0]
         lanes[bwd[0]].oncoming_fid = fwd[0]
         for rb, group in ((rb_f, fwd), (rb_b, bwd)):
-            poly = shapely.union_all([lanes[f].polygon() for f in group]).buffer(0.01).buffer(-0.01)
+            # the roadblock (lane group) is the paved road of its direction, kerb to centre line: its lanes
+            # and the shoulder beside the rightmost one (as nuPlan's lane groups reach the road edge)
+            last = lanes[group[-1]]
+            shoulder = Polygon(np.concatenate([offset_polyline(last.xy, last.heading, -0.5 * last.width_m + 0.05),
+                                               offset_polyline(last.xy, last.heading, -0.5 * last.width_m
+                                                               - config.shoulder_width_m)[::-1]]))
+            poly = shapely.union_all([lanes[f].polygon() for f in group] + [shoulder.buffer(0)])
+            poly = poly.buffer(0.01).buffer(-0.01)
             if poly.geom_type != "Polygon":
                 poly = poly.convex_hull
             lb, rbd = ids("boundary"), ids("boundary")

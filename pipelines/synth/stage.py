@@ -6,17 +6,23 @@ readers; shared/spec/navsim-data.md 1.1 and 5.1, nuplan-formats.md 1 and 7):
   ROOT/maps/                                        a NUPLAN_MAPS_ROOT (version JSON + all four cities)
   ROOT/navsim_logs/synth/<log_name>.pkl             OpenScene log pickles (data_split "synth")
   ROOT/sensor_blobs/synth/<log_name>/MergedPointCloud/<token>.pcd   LiDAR sweeps (with --lidar)
-  ROOT/splits/train_test_split/synth_{train,test}.yaml (+ scene_filter/...)  split by log (~80/20)
+  ROOT/sensor_blobs/synth/<log_name>/CAM_*/<token>.jpg             camera images (--cameras front|all)
+  ROOT/splits/train_test_split/synth_{train,test}.yaml (+ scene_filter/...)  split by log (~80/20), all windows
+  ROOT/splits/train_test_split/synth_nav{train,test}.yaml     NAVSIM-style challenging scenes (navsplits.py)
+  ROOT/splits/nav_scene_scores.parquet              the constant-velocity and expert PDMS of every window
+  ROOT/situations.csv, ROOT/scene_situations.parquet  the behaviour mix: share of scenes per situation
   ROOT/manifest.json                                stage "synth" (written last: the world is complete)
   ROOT/.synth_progress/                             while generating: the config's hash, a mark for the maps and
                                                     a summary row per finished log, so an interrupted run resumes
                                                     (removed at the end)
 
-Camera entries (all 8 CAM_* keys, data_path strings and calibration) are written into the logs, but no
-image files are: the synthetic world has no renderer. Every log is a pure function of (seed, log index,
-config), so the bytes are the same for any worker count; each file is written atomically and a log's
-pickle is written after its sweeps, so an interrupted run never leaves a half-written file, and a rerun
-with the same config generates only the logs that are missing.
+Every frame lists all 8 CAM_* entries (data_path and calibration); images are rendered (`camera.py`) for
+the cameras chosen: none, front (CAM_L0, CAM_F0, CAM_R0; the default) or all 8. Every log is a pure
+function of (seed, log index, config), so the bytes are the same for any worker count; each file is
+written atomically and a log's pickle is written after its sensor blobs, so an interrupted run never leaves
+a half-written file, and a rerun with the same config generates only the logs that are missing. Sensor
+blobs are renamed into place without an fsync each (the cost of hundreds of small flushes per log): an
+interrupted process loses nothing, but after an operating-system crash regenerate with --overwrite.
 """
 from __future__ import annotations
 
@@ -31,27 +37,36 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
-from pipelines.core.atomic import write_json_atomic
+from pipelines.core.atomic import atomic_path, write_json_atomic, write_text_atomic
 from pipelines.core.config import config_hash
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig, run_tasks
 from pipelines.core.failures import FAILURES_NAME, Failure, no_success_error, write_failures
 from pipelines.core.manifest import write_manifest
 from pipelines.core.progress import NullProgress, Progress
-from pipelines.scenes.filters import SceneFilter, write_split
+from pipelines.scenes.filters import write_split
 from pipelines.scenes.logs import write_log
+from pipelines.scenes.images import write_jpeg
 from pipelines.scenes.maps import write_map_root
 from pipelines.scenes.model import MAP_LOCATIONS, Log
 from pipelines.scenes.pcd import write_pcd
+from .behaviour import SITUATIONS, scene_situations, situation_shares
+from .camera import camera_names
 from .mapwrite import network_layers
+from .navsplits import SCORES_NAME, WINDOWS, NavFilterTask, nav_filter, score_log, write_scores
 from .roads import NetworkConfig, RoadNetwork, build_network
-from .world import BASE_TIME, WorldConfig, build_frames, simulate_log
+from .world import BASE_TIME, WorldConfig, build_frames, camera_images, simulate_log
 
 logger = logging.getLogger(__name__)
 
 STAGE = "synth"
 DATA_SPLIT = "synth"
+SPLIT_NAMES = ("synth_train", "synth_test", "synth_navtrain", "synth_navtest")
+SITUATIONS_CSV = "situations.csv"
+SITUATIONS_PARQUET = "scene_situations.parquet"
 PROGRESS_DIR = ".synth_progress"
 _PROGRESS_CONFIG = "config.json"
 _MAPS_DONE = "maps.done.json"
@@ -63,7 +78,10 @@ class SynthConfig:
 
     logs: number of logs; frames_per_log: 2 Hz frames per log (>= 14 for one NAVSIM scene);
     maps: how many of the four cities the logs are spread over (all four maps are always written);
-    seed: the world seed; lidar: write LiDAR sweeps; test_fraction: share of logs in synth_test.
+    seed: the world seed; lidar: write LiDAR sweeps; cameras: which camera images to render (none,
+    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test; nav_splits: also
+    select synth_navtrain / synth_navtest the way NAVSIM selected navtrain / navtest (v1 PDMS of every
+    window, about 0.1 s per window).
     """
 
     logs: int = 20
@@ -71,7 +89,9 @@ class SynthConfig:
     maps: int = 4
     seed: int = 0
     lidar: bool = True
+    cameras: str = "front"
     test_fraction: float = 0.2
+    nav_splits: bool = True
     network: NetworkConfig = field(default_factory=NetworkConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -85,10 +105,11 @@ class SynthConfig:
             raise ConfigError(f"maps = {self.maps}", expected=f"1..{len(MAP_LOCATIONS)} (the nuPlan cities)")
         if not 0.0 <= self.test_fraction < 1.0:
             raise ConfigError(f"test_fraction = {self.test_fraction}", expected="in [0, 1)")
+        camera_names(self.cameras)
 
     def world_config(self) -> WorldConfig:
         return dataclasses.replace(self.world, frames_per_log=self.frames_per_log, lidar=self.lidar,
-                                   network=self.network)
+                                   cameras=camera_names(self.cameras), network=self.network)
 
 
 def log_name(log_index: int, frames_per_log: int) -> str:
@@ -127,16 +148,24 @@ def generate_log(task: LogTask) -> dict[str, Any]:
     frames, sweeps = build_frames(net, sim, wcfg, log_name=name, log_index=task.log_index, seed=cfg.seed,
                                   vehicle_name=f"synth-{task.log_index % 1000:03d}")
     sensor_root = root / "sensor_blobs" / DATA_SPLIT
-    n_points = 0
+    n_points = n_images = 0
     if cfg.lidar:
         for fr, pts in zip(frames, sweeps):
-            write_pcd(sensor_root / fr.lidar_path, pts)
+            write_pcd(sensor_root / fr.lidar_path, pts, fsync=False)
             n_points += int(pts.shape[1])
+    for path, image in camera_images(net, sim, frames, wcfg):
+        write_jpeg(sensor_root / path, image, wcfg.camera.jpeg_quality, fsync=False)
+        n_images += 1
     write_log(root / "navsim_logs" / DATA_SPLIT / f"{name}.pkl", Log(name=name, frames=tuple(frames)))
     cmd = np.stack([f.driving_command for f in frames]).sum(axis=0)
+    turns = [net.lanes[int(f)].turn if net.lanes[int(f)].kind == "connector" else "" for f in sim.ego_lane]
+    scenes = scene_situations(sim.ego, turns, sim.maneuvers, sim.reasons, sim.frame_steps,
+                              num_history=WINDOWS.num_history_frames, num_future=WINDOWS.num_future_frames)
     return {"log_name": name, "map_location": location, "frames": len(frames), "points": n_points,
+            "images": n_images,
             "commands": cmd.tolist(), "maneuvers": sorted(set(sim.maneuvers) - {""}),
-            "distance_m": float(np.sum(np.hypot(*np.diff(sim.ego[:, :2], axis=0).T)))}
+            "distance_m": float(np.sum(np.hypot(*np.diff(sim.ego[:, :2], axis=0).T))),
+            "scene_situations": [(frames[f].token, sorted(labels)) for f, labels in scenes]}
 
 
 def _clear_outputs(root: Path) -> None:
@@ -145,13 +174,55 @@ def _clear_outputs(root: Path) -> None:
         if p.exists():
             shutil.rmtree(p)
     tts = root / "splits" / "train_test_split"
-    for name in ("synth_train", "synth_test"):
+    for name in SPLIT_NAMES:
         for p in (tts / f"{name}.yaml", tts / "scene_filter" / f"{name}.yaml"):
             if p.exists():
                 p.unlink()
-    for p in (root / "manifest.json", root / FAILURES_NAME):
+    for p in (root / "manifest.json", root / FAILURES_NAME, root / "splits" / SCORES_NAME, root / SITUATIONS_CSV,
+              root / SITUATIONS_PARQUET):
         if p.exists():
             p.unlink()
+
+
+def _nav_splits(root: Path, logs: list[str], train: list[str], test: list[str], executor: ExecutorConfig,
+                progress: Progress, failures: list[Failure], fail_fast: bool) -> dict[str, int]:
+    """Score every window of every log (navsplits.score_log, sharded by log) and write synth_navtrain /
+    synth_navtest and the scores file; returns the scene counts."""
+    log_dir = root / "navsim_logs" / DATA_SPLIT
+    tasks = [NavFilterTask(str(log_dir / f"{name}.pkl"), str(root / "maps")) for name in logs]
+    per_log: dict[str, list[dict[str, Any]]] = {}
+    progress.start(len(tasks), "nav splits")
+    for task, outcome in run_tasks(score_log, tasks, executor):
+        if isinstance(outcome, Exception):
+            failures.append(Failure.from_exception(STAGE, Path(task.log_path).stem, outcome))
+            logger.error("nav-split scoring of %s failed: %s", task.log_path, outcome)
+            if fail_fast:
+                break
+        else:
+            per_log[Path(task.log_path).stem] = outcome
+        progress.advance()
+    progress.stop()
+    scores = [r for name in sorted(per_log) for r in per_log[name]]
+    write_scores(root / "splits" / SCORES_NAME, scores)
+    counts = {}
+    for name, split_logs_ in (("synth_navtrain", train), ("synth_navtest", test)):
+        filt = nav_filter(split_logs_, scores)
+        write_split(root / "splits", name, DATA_SPLIT, filt)
+        counts[f"{name}_scenes"] = len(filt.tokens)
+    return counts
+
+
+def _write_situations(root: Path, rows: list[dict[str, Any]], shares: dict[str, float]) -> None:
+    """situations.csv (situation, scenes, share) and scene_situations.parquet (token, log_name, situations)."""
+    n = sum(len(r["scene_situations"]) for r in rows)
+    lines = ["situation,scenes,share"] + [f"{s},{round(shares[s] * n)},{shares[s]:.4f}" for s in SITUATIONS]
+    write_text_atomic(root / SITUATIONS_CSV, "\n".join(lines) + "\n")
+    table = pa.table({
+        "token": pa.array([tok for r in rows for tok, _ in r["scene_situations"]], pa.string()),
+        "log_name": pa.array([r["log_name"] for r in rows for _ in r["scene_situations"]], pa.string()),
+        "situations": pa.array([labels for r in rows for _, labels in r["scene_situations"]], pa.list_(pa.string()))})
+    with atomic_path(root / SITUATIONS_PARQUET) as tmp:
+        pq.write_table(table, tmp)
 
 
 def split_logs(names: list[str], test_fraction: float) -> tuple[list[str], list[str]]:
@@ -258,21 +329,29 @@ def generate_world(config: SynthConfig, root: str | Path, executor: ExecutorConf
     train, test = split_logs([r["log_name"] for r in rows], config.test_fraction)
     splits_dir = root / "splits"
     for name, logs in (("synth_train", train), ("synth_test", test)):
-        write_split(splits_dir, name, DATA_SPLIT,
-                    SceneFilter(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True,
-                                log_names=tuple(logs)))
+        write_split(splits_dir, name, DATA_SPLIT, WINDOWS.replace(log_names=tuple(logs)))
+    nav = {}
+    if config.nav_splits and rows:
+        nav = _nav_splits(root, [r["log_name"] for r in rows], train, test, executor, progress, failures, fail_fast)
+    per_scene = [set(labels) for r in rows for _, labels in r["scene_situations"]]
+    shares = situation_shares(per_scene)
+    _write_situations(root, rows, shares)
     if failures:
         write_failures(root / FAILURES_NAME, failures)
     commands = np.sum([r["commands"] for r in rows], axis=0).tolist() if rows else [0, 0, 0, 0]
     counts = {"logs": len(rows), "frames": int(sum(r["frames"] for r in rows)),
-              "points": int(sum(r["points"] for r in rows)), "train_logs": len(train), "test_logs": len(test),
-              "failed": len(failures), "commands_left_straight_right_unknown": commands}
+              "points": int(sum(r["points"] for r in rows)), "images": int(sum(r["images"] for r in rows)),
+              "train_logs": len(train), "test_logs": len(test), "scenes": len(per_scene), **nav,
+              "failed": len(failures), "commands_left_straight_right_unknown": commands,
+              "situation_shares": shares}
     write_manifest(root, STAGE, config, inputs={}, dims={"data_split": DATA_SPLIT, "frame_interval_s": 0.5,
                                                           "frames_per_log": config.frames_per_log,
-                                                          "lidar": config.lidar, "camera_images": False},
+                                                          "lidar": config.lidar,
+                                                          "camera_images": list(camera_names(config.cameras))},
                    counts=counts)
     shutil.rmtree(root / PROGRESS_DIR, ignore_errors=True)
     return {"root": str(root), "maps_root": str(root / "maps"), "log_dir": str(root / "navsim_logs" / DATA_SPLIT),
             "sensor_dir": str(root / "sensor_blobs" / DATA_SPLIT), "splits_dir": str(splits_dir),
             "counts": counts, "logs": rows, "failures": failures, "resumed_logs": len(done),
-            "note": "camera data_path strings are written for all 8 cameras; image files are not"}
+            "note": f"camera images: {', '.join(camera_names(config.cameras)) or 'none'} "
+                    "(every frame lists all 8 camera entries)"}

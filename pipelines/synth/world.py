@@ -6,7 +6,8 @@ axle, [vx, vy, ax, ay] in the ego frame, the driving command as OpenScene comput
 further along the route centreline, lateral offset >= +2 m left, <= -2 m right; navsim-data.md 1.4), the
 route `roadblock_ids` (roadblocks and roadblock connectors in driving order, the same in every frame),
 `traffic_lights` (connector fid, is_red) of lit junctions near the ego, annotations in the ego frame with
-stable track tokens, camera entries for all 8 cameras and the LiDAR path (and, optionally, the sweep).
+stable track tokens, camera entries for all 8 cameras and the LiDAR path (and, optionally, the sweep and
+the camera images: `camera_images`, rendered by camera.py).
 Units: metres, seconds, radians; timestamps in integer microseconds, 500,000 apart.
 """
 from __future__ import annotations
@@ -15,16 +16,19 @@ import datetime as _dt
 import hashlib
 import math
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
 from pipelines.core.geometry import global_to_local, quaternion_from_yaw, wrap_angle
 from pipelines.scenes.model import CAMERA_NAMES, Annotations, Camera, Frame
+from .camera import FRONT_CAMERAS, INTRINSICS, CameraConfig, camera_extrinsics, render_frame, scene_geometry
 from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
-                      Occupancy, draw_wander, exit_blocked, idm_scalar, must_yield, lane_leader, time_to_cover, place_on_walk, random_lane_walk)
+                      Occupancy, crosswalk_blocked, crosswalk_people, draw_wander, exit_blocked, idm_scalar, lane_leader,
+                      must_yield, place_on_walk, random_lane_walk, time_to_cover)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -49,8 +53,9 @@ class WorldConfig:
     roadside_static_objects: int = 4
     blocked_lane_probability: float = 0.2
     #: share of logs that start on a two-way single-lane road with a broken-down car or a work zone ahead
-    #: and a gap in the oncoming traffic (the expert overtakes through the oncoming lane)
-    overtake_scenario_probability: float = 0.3
+    #: and a gap in the oncoming traffic (the expert passes it within its lane when the car is pulled over
+    #: far enough, else through the oncoming lane)
+    overtake_scenario_probability: float = 0.15
     max_bicycles: int = 3
     #: other vehicles' and bicycles' lateral wander about their path (see `traffic.draw_wander`), metres
     vehicle_wander_amplitude_m: tuple[float, float] = (0.05, 0.12)
@@ -60,9 +65,12 @@ class WorldConfig:
     command_lookahead_m: float = 20.0
     command_lateral_m: float = 2.0
     lidar: bool = True
+    #: cameras whose images are rendered (names of camera.CAMERA_RIG; every frame lists all 8 either way)
+    cameras: tuple[str, ...] = FRONT_CAMERAS
     network: NetworkConfig = field(default_factory=NetworkConfig)
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     lidar_config: LidarConfig = field(default_factory=LidarConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
 
 
 def token_hex(*parts) -> str:
@@ -77,6 +85,8 @@ class SimResult:
     ego: (T, 6) x, y, yaw, v, a, yaw_rate; ego_lane: (T,) lane fid; ref_heading: (T,); t: (T,) seconds.
     frames_objects: per frame, dict of arrays (ident, name, xy, yaw, size, vxy).
     future_path: (P, 2) the ego's driven positions followed by its planned reference (for commands).
+    maneuvers, reasons: (T,) the ego's manoeuvre ("", "lane_change", "overtake", "nudge") and what limits its speed
+    (`expert.Ego.step`: "free", "curve", "lead_<class>", "red", "amber", "junction_busy", "yield", ...).
     """
 
     ego: np.ndarray
@@ -89,17 +99,18 @@ class SimResult:
     route: list[int]
     lights: list[list[tuple[int, bool]]]
     maneuvers: list[str]
+    reasons: list[str]
 
 
 # --------------------------------------------------------------------------------------------- setup
 def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     lanes = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0]
     overtake = rng.random() < cfg.overtake_scenario_probability
-    two_way_single = [ln for ln in lanes if ln.length > 125.0 and ln.oncoming_fid is not None
+    two_way_single = [ln for ln in lanes if ln.length > 105.0 and ln.oncoming_fid is not None
                       and len(net.roadblocks[ln.group_fid].lane_fids) == 1 and not ln.crosswalks]
     if overtake and two_way_single:
         start = two_way_single[int(rng.integers(len(two_way_single)))]
-        s0 = float(rng.uniform(5.0, start.length - 120.0))
+        s0 = float(rng.uniform(5.0, start.length - 100.0))
     else:
         overtake = False
         start = lanes[int(rng.integers(len(lanes)))]
@@ -125,7 +136,8 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         if overtake:  # a gap in the oncoming traffic: nobody starts on the oncoming lane
             no_spawn.add(int(start.oncoming_fid))
         if rng.random() < 0.5:  # a broken-down car, often pulled over half onto the shoulder
-            shift = -float(rng.uniform(0.6, 1.3)) if rng.random() < 0.6 and start.right_fid is None else 0.0
+            # (most are pulled over by 1.3-2 m, half onto the shoulder, and are passed within the own lane)
+            shift = -float(rng.uniform(1.3, 2.0)) if rng.random() < 0.6 and start.right_fid is None else 0.0
             agents.append(Agent(ident, "vehicle", np.array([4.7, 1.95, 1.6]), bx - shift * np.sin(bh),
                                 by + shift * np.cos(bh), bh))
             ident += 1
@@ -143,8 +155,11 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     for _ in range(int(rng.integers(0, cfg.max_bicycles + 1)) if edge else 0):
         ln = edge[int(rng.integers(len(edge)))]
         s = float(rng.uniform(2.0, ln.length - 5.0))
-        path = LanePath(net, random_lane_walk(net, ln.fid, 300.0, rng, blocked, no_left=True)).arrays()
+        walk = random_lane_walk(net, ln.fid, 300.0, rng, blocked, avoid_turns=("left",))
         v = float(rng.uniform(*cfg.bicycle_speed_mps))
+        if any(net.lanes[f].turn == "left" for f in walk):
+            continue  # a bicycle at the road edge would turn left across the lanes: none rides there
+        path = LanePath(net, walk).arrays()
         agents.append(Agent(ident, "bicycle", np.array([1.8, 0.6, 1.7]), path=path, s=s, v=v, v0=v,
                             lateral_m=-(0.5 * ln.width_m + 0.8)))
         ident += 1
@@ -165,12 +180,17 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
         fid, s = cands[i]
         ln = net.lanes[fid]
         x, y = ln.xy[min(int(np.searchsorted(ln.s, s)), len(ln.s) - 1)]
-        if np.hypot(x - ex, y - ey) < 14.0:
+        # keep clear of the ego: 14 m all round, and on its own lane ahead the distance it covers in 2.5 s
+        d_ego = float(np.hypot(x - ex, y - ey))
+        if d_ego < 14.0 or (fid == start.fid and 0.0 < s - s0 < max(14.0, 2.5 * v0 + EGO_FRONT_M)):
             continue
         truck = rng.random() < 0.08
+        walk = random_lane_walk(net, fid, 450.0, rng, blocked, avoid_turns=("left", "right") if truck else ())
+        # a truck's box (8-11 m) would sweep the neighbouring lanes in a junction turn: trucks only go straight
+        truck = truck and all(net.lanes[f].turn in ("", "straight") for f in walk)
         size = np.array([rng.uniform(8, 11), 2.5, 3.3]) if truck else \
             np.array([rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.05), rng.uniform(1.45, 1.9)])
-        path = LanePath(net, random_lane_walk(net, fid, 450.0, rng, blocked)).arrays()
+        path = LanePath(net, walk).arrays()
         v = float(rng.uniform(0.5, 0.9) * ln.speed_limit_mps)
         a = Agent(ident, "vehicle", size, path=path, s=s, v=v, v0=ln.speed_limit_mps * rng.uniform(0.85, 1.05))
         agents.append(a)
@@ -247,7 +267,7 @@ def _objects(agents: list[Agent], lag_s: float = 0.0) -> dict[str, np.ndarray]:
             "yaw": np.array([p[2] for p in poses]), "size": np.array([a.size for a in act]).reshape(-1, 3),
             "vxy": np.array([[a.vx, a.vy] for a in act]).reshape(-1, 2),
             "static": np.array([a.path is None and a.walk is None for a in act], dtype=bool),
-            "is_ped": np.array([a.name == "pedestrian" for a in act], dtype=bool),
+            "is_vru": np.array([a.name in ("pedestrian", "bicycle") for a in act], dtype=bool),
             "ident": np.array([a.ident for a in act], dtype=np.int64),
             "name": np.array([a.name for a in act], dtype=object)}
 
@@ -273,7 +293,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
     n_total = n_warm + n_log + n_tail
     idm = IDMParams()
     stop_idm = IDMParams(time_gap_s=0.8, min_gap_m=0.5)
-    ego_tr, lane_tr, head_tr, man_tr = [], [], [], []
+    ego_tr, lane_tr, head_tr, man_tr, why_tr = [], [], [], [], []
     frames_objects, lights = [], []
     frame_steps = []
     lit = [i for i in net.intersections.values() if i.lit]
@@ -303,8 +323,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             occ.next_turn[-1] = net.lanes[ego.path.fids[ek + 1]].turn
         if eln.kind == "connector" and eln.lit:
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
-        crosswalk_busy = {a.crosswalk for a in agents if a.name == "pedestrian" and a.crosswalk is not None
-                          and a.active}
+        crosswalk_busy = crosswalk_people(net, agents)
         # traffic is advanced every `traffic_substeps` steps and its objects are captured at those steps
         # (before advancing): on the steps in between the captured objects are this much behind time t
         lag = (step % cfg.traffic_substeps) * dt
@@ -316,6 +335,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             lane_tr.append(ego.lane_fid)
             head_tr.append(ego.ref_heading)
             man_tr.append(ego.maneuver)
+            why_tr.append(ego.why)
             if (step - n_warm) % per_frame == 0 and (step - n_warm) // per_frame < cfg.frames_per_log:
                 frame_steps.append(step - n_warm)
                 frames_objects.append(_lagged(objs_now, lag))
@@ -340,7 +360,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
     return SimResult(ego=np.array(ego_tr), ego_lane=np.array(lane_tr), ref_heading=np.array(head_tr),
                      t=np.arange(len(ego_tr)) * dt, frame_steps=np.array(frame_steps),
                      frames_objects=frames_objects, future_path=future_path, route=route, lights=lights,
-                     maneuvers=man_tr)
+                     maneuvers=man_tr, reasons=why_tr)
 
 
 def _route_roadblocks(net: RoadNetwork, lane_trace: list[int], ego: Ego) -> list[int]:
@@ -377,7 +397,7 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
         ln = net.lanes[a.path.fids[k]]
         stop = None
         for c0, c1, cw in ln.crosswalks:
-            if cw in crosswalk_busy and start + c0 - 1.0 > front - 0.3:
+            if start + c0 - 1.0 > front - 0.3 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy):
                 stop = start + c0 - 1.0
                 break
         if stop is None and ln.kind == "connector" and not ln.lit and ln.fid not in a.committed:
@@ -464,24 +484,32 @@ def driving_commands(sim: SimResult, cfg: WorldConfig) -> np.ndarray:
     return out
 
 
-#: camera name -> (yaw of the optical axis in the ego frame, translation (x, y, z) m)
-_CAMERA_RIG = {"CAM_F0": (0.0, (1.9, 0.0, 1.6)), "CAM_L0": (np.deg2rad(55), (1.7, 0.5, 1.6)),
-               "CAM_L1": (np.deg2rad(110), (0.9, 0.9, 1.6)), "CAM_L2": (np.deg2rad(150), (-0.2, 0.7, 1.6)),
-               "CAM_R0": (np.deg2rad(-55), (1.7, -0.5, 1.6)), "CAM_R1": (np.deg2rad(-110), (0.9, -0.9, 1.6)),
-               "CAM_R2": (np.deg2rad(-150), (-0.2, -0.7, 1.6)), "CAM_B0": (np.pi, (-1.0, 0.0, 1.6))}
-_INTRINSICS = np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]])
-_DISTORTION = np.array([-0.356, 0.172, -0.00097, -0.00043, -0.045])
-
-
 def _camera(log_name: str, name: str, token: str) -> Camera:
-    yaw, trans = _CAMERA_RIG[name]
-    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
-    down = np.array([0.0, 0.0, -1.0])
-    rot = np.stack([right, down, fwd], axis=1)  # camera axes (x right, y down, z forward) in the ego frame
+    """The `cams[name]` entry of a frame: the image path (relative to sensor_blobs/<split>/) and the rig's
+    calibration; the images are rendered with the pinhole model, so the distortion is zero."""
+    rot, trans = camera_extrinsics(name)
     return Camera(data_path=f"{log_name}/{name}/{token}.jpg", sensor2lidar_rotation=rot,
-                  sensor2lidar_translation=np.asarray(trans, dtype=np.float64), intrinsics=_INTRINSICS.copy(),
-                  distortion=_DISTORTION.copy())
+                  sensor2lidar_translation=trans, intrinsics=INTRINSICS.copy(), distortion=np.zeros(5))
+
+
+def frame_time_s(sim: SimResult, cfg: WorldConfig, f: int) -> float:
+    """Simulation time (s) of frame f: the time its lights, objects and ego state were recorded at."""
+    return (round(cfg.warmup_s / cfg.sim_dt_s) + int(sim.frame_steps[f])) * cfg.sim_dt_s
+
+
+def camera_images(net: RoadNetwork, sim: SimResult, frames: list[Frame], cfg: WorldConfig
+                  ) -> Iterator[tuple[str, object]]:
+    """(data_path, PIL image) of every camera in `cfg.cameras` of every frame, one at a time (see
+    `camera.render_frame`); data_path is the frame's `cams[...]` path, relative to sensor_blobs/<split>/."""
+    if not cfg.cameras:
+        return
+    scene = scene_geometry(net, cfg.camera)
+    for f, fr in enumerate(frames):
+        st = int(sim.frame_steps[f])
+        images = render_frame(scene, sim.ego[st, :3], sim.frames_objects[f], frame_time_s(sim, cfg, f),
+                              cfg.cameras, cfg.camera)
+        for name, image in images.items():
+            yield fr.cameras[name].data_path, image
 
 
 def build_frames(net: RoadNetwork, sim: SimResult, cfg: WorldConfig, *, log_name: str, log_index: int,

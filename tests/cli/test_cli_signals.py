@@ -27,7 +27,8 @@ EXIT_WITHIN_S = 10.0
 def world(tmp_path_factory):
     """10 logs x 24 frames (11 scenes each; 8 logs in synth_train), no LiDAR, and a 4-entry vocabulary."""
     root = tmp_path_factory.mktemp("sigworld")
-    generate_world(SynthConfig(logs=10, frames_per_log=24, maps=1, lidar=False, seed=2, test_fraction=0.2),
+    generate_world(SynthConfig(logs=10, frames_per_log=24, maps=1, lidar=False, cameras="none", nav_splits=False,
+                               seed=2, test_fraction=0.2),
                    root / "w", ExecutorConfig(kind="serial"))
     t = np.arange(1, 9) * 0.5
     vocab = np.stack([np.stack([v * t, np.zeros(8), np.zeros(8)], axis=-1) for v in (0.0, 3.0, 6.0, 9.0)])

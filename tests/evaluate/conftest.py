@@ -18,7 +18,8 @@ from pipelines.synth.stage import SynthConfig, generate_world  # noqa: E402
 @pytest.fixture(scope="session")
 def world(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("eval_world")
-    generate_world(SynthConfig(logs=4, frames_per_log=18, maps=1, seed=5, lidar=False, test_fraction=0.5), root, SERIAL)
+    generate_world(SynthConfig(logs=4, frames_per_log=18, maps=1, seed=5, lidar=False, cameras="none",
+                               nav_splits=False, test_fraction=0.5), root, SERIAL)
     return root
 
 

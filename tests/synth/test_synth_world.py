@@ -5,9 +5,11 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import shapely
 import yaml
+from PIL import Image
 
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
@@ -18,7 +20,10 @@ from pipelines.scenes.logs import list_logs, read_log
 from pipelines.scenes.maps import load_map
 from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
 from pipelines.scenes.pcd import read_pcd
+from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
+from pipelines.synth.camera import FRONT_CAMERAS
 from pipelines.synth.mapwrite import drivable_union, network_layers
+from pipelines.synth.navsplits import SCORES_NAME, constant_velocity_poses
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
@@ -74,6 +79,12 @@ def test_frames_have_every_key(world):
         assert f.roadblock_ids == log.frames[0].roadblock_ids and len(f.roadblock_ids) >= 1
         assert set(f.annotations.names) <= set(KNOWN_NAMES)
         assert (world / "sensor_blobs" / "synth" / f.lidar_path).is_file()
+        for name, c in f.cameras.items():  # default --cameras front: CAM_L0, CAM_F0, CAM_R0 are rendered
+            assert (world / "sensor_blobs" / "synth" / c.data_path).is_file() == (name in FRONT_CAMERAS)
+            assert c.data_path == f"{log.name}/{name}/{f.token}.jpg" and not c.distortion.any()
+    with Image.open(world / "sensor_blobs" / "synth" / log.frames[0].cameras["CAM_F0"].data_path) as im:
+        image = np.asarray(im)  # as NAVSIM reads camera images
+    assert image.shape == (1080, 1920, 3) and image.dtype == np.uint8
 
 
 def test_determinism_independent_of_workers(world, tmp_path):
@@ -219,16 +230,17 @@ def test_red_lights_obeyed(city_sims):
 
 def test_world_statistics(city_sims):
     """Realistic signals: the ego is stopped in roughly 10-20 % of frames; bicycles ride in most logs;
-    the expert overtakes through the oncoming lane in several logs."""
+    the expert passes obstacles in several logs, within its lane or through the oncoming lane."""
     _, cfg, results = city_sims
-    stopped, bikes, overtakes = [], 0, 0
+    stopped, bikes, passes, overtakes = [], 0, 0, 0
     for net, sim in results:
         stopped.append(np.mean(sim.ego[sim.frame_steps, 3] < 0.5))
         names = np.concatenate([o["name"] for o in sim.frames_objects])
         bikes += int((names == "bicycle").any())
+        passes += int("overtake" in sim.maneuvers or "nudge" in sim.maneuvers)
         overtakes += int("overtake" in sim.maneuvers)
     assert 0.05 < np.mean(stopped) < 0.25, np.mean(stopped)
-    assert bikes >= 12 and overtakes >= 3, (bikes, overtakes)
+    assert bikes >= 12 and passes >= 3 and overtakes >= 1, (bikes, passes, overtakes)
 
 
 def test_two_phase_signals():
@@ -294,3 +306,45 @@ def test_point_clouds_hit_boxes(world):
             inside = (np.abs(lx) < b[3] / 2 + 0.1) & (np.abs(ly) < b[4] / 2 + 0.1) & (pts[2] > 0.2) & (pts[2] < b[2] + b[5] / 2 + 0.1)
             hits += int(inside.any())
     assert hits > 0
+
+
+def test_nav_splits_follow_navsims_rule(world):
+    """synth_navtrain / synth_navtest hold exactly the windows of synth_train / synth_test where the
+    constant-velocity agent scores PDMS < 0.8 and the expert PDMS >= 0.8 (v1), as NAVSIM selected its splits."""
+    scores = pq.read_table(world / "splits" / SCORES_NAME).to_pylist()
+    assert len(scores) == 3 * (16 - 14 + 1)
+    for r in scores:
+        assert r["kept"] == (r["cv_pdms"] < 0.8 and r["human_pdms"] >= 0.8)
+    for nav, base in (("synth_navtrain", "synth_train"), ("synth_navtest", "synth_test")):
+        split, all_windows = resolve_split(nav, world), resolve_split(base, world)
+        kept = {r["token"] for r in scores if r["kept"] and r["log_name"] in all_windows.scene_filter.log_names}
+        tokens = {w.token for p in list_logs(split.log_dir, split.scene_filter.log_names)
+                  for w in scene_windows(read_log(p), split.scene_filter)}
+        assert tokens == kept and split.scene_filter.frame_interval == 1
+    counts = read_manifest(world, stage="synth").counts
+    assert counts["synth_navtrain_scenes"] + counts["synth_navtest_scenes"] == sum(r["kept"] for r in scores)
+
+
+def test_constant_velocity_agent_poses():
+    poses = constant_velocity_poses(np.array([3.0, 4.0]))
+    assert poses.shape == (8, 3) and np.allclose(poses[:, 0], 2.5 * np.arange(1, 9)) and not poses[:, 1:].any()
+
+
+def test_behaviour_mix_covers_every_situation(city_sims):
+    """Over 24 logs the expert changes lanes, passes obstacles, turns both ways and goes straight at
+    junctions, follows and stops behind vehicles, waits at red lights, yields to vehicles, slows for people
+    and sets off from stops; every scene carries a label, "cruise" only alone."""
+    nets, cfg, results = city_sims
+    per_scene = []
+    for net, sim in results:
+        turns = [net.lanes[int(f)].turn if net.lanes[int(f)].kind == "connector" else "" for f in sim.ego_lane]
+        scenes = scene_situations(sim.ego, turns, sim.maneuvers, sim.reasons, sim.frame_steps)
+        assert [f for f, _ in scenes] == list(range(3, cfg.frames_per_log - 10))
+        per_scene += [labels for _, labels in scenes]
+    shares = situation_shares(per_scene)
+    assert set(shares) == set(SITUATIONS) and all(0.0 <= v <= 1.0 for v in shares.values())
+    # waiting (< 2 m/s) for people is rare (0-4 % of scenes, depending on the world's seed): in these 24
+    # logs the expert only slows for them, so here it is their limiting its speed that must occur
+    assert all(shares[s] > 0 for s in SITUATIONS if s != "yield_pedestrian"), shares
+    assert any(w == "crosswalk" or w.startswith("lead_pedestrian") for _, sim in results for w in sim.reasons)
+    assert all(labels == {"cruise"} or "cruise" not in labels for labels in per_scene)
