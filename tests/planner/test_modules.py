@@ -70,7 +70,7 @@ def test_cdrive_train_and_test_shapes():
     assert tuple(out.sim_logits.shape) == (2, 16, 5) and tuple(out.future_bev_logits.shape) == (2, 8, 32, 64)
     for b in range(2):  # the subset always holds the future anchor and the expert-nearest entry
         assert int(tg.future_anchor[b]) in out.anchor[b, :8].tolist()
-    assert float(out.stages[-1][..., 2].abs().max()) <= np.pi
+    assert float(out.stages[-1][..., 2].detach().abs().max()) <= np.pi
     model.eval()
     with torch.no_grad():
         for cset, c in (("unified", 2 * K), ("vocab", K), ("refined", K)):
