@@ -100,7 +100,7 @@ def test_ego_status_mlp_reorders_navsim_inputs():
         first.bias.zero_()
         first.weight[0, 0] = 1.0    # NAVSIM's input 0 = velocity x = our status[4]
     h = torch.relu(first(torch.cat([s[:, 4:8], s[:, 0:4]], dim=-1)))
-    assert float(h[0, 0]) == 4.0
+    assert float(h[0, 0].detach()) == 4.0
     assert tuple(m(PlannerInputs(None, torch.zeros(1, 1, 256, 256), s)).shape) == (1, 8, 3)
 
 
