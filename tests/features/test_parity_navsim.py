@@ -1,8 +1,8 @@
 """Parity of the feature store with NAVSIM's own TransFuser builders (main @ 0a380a9), on the fixture (with
 LiDAR and camera files written here) and on synthetic-world scenes (LiDAR from the synthetic caster).
 
-Needs `navsim` importable (run with `-m navsim` in an environment with upstream NAVSIM, e.g.
-/work/ref/run-navsim-tests.sh <worktree> v2 tests/features); skipped otherwise. Compared per scene: camera
+Needs `navsim` importable (run `pytest -m navsim tests/features` in an environment where upstream NAVSIM and
+nuplan-devkit are installed beside cddrive); skipped otherwise. Compared per scene: camera
 tensor, LiDAR histogram, status vector (of the store and of the NAVSIM adapter's PlannerInputs built from
 NAVSIM's own AgentInput), trajectory, agent states and labels (all identical), and the BEV
 semantic map (classes 0-6; pixels under WoTE's ego box, class 7, are not in NAVSIM's map and are left out),
