@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.core.executors import ExecutorConfig  # noqa: E402
 from pipelines.core.geometry import global_to_local  # noqa: E402
 from pipelines.synth.lidar import LidarConfig, cast_sweep  # noqa: E402
-from pipelines.synth.stage import SynthConfig, generate_world, network_for  # noqa: E402
+from pipelines.synth.stage import SynthConfig, city_of, generate_world, network_for  # noqa: E402
 from pipelines.synth.world import WorldConfig, simulate_log  # noqa: E402
 
 
@@ -114,31 +114,88 @@ def lidar_baseline(n_sweeps: int = 2) -> tuple[float, float, int, int]:
     return t_vec, t_naive, int(np.sum(vec)), int(np.sum(naive))
 
 
-def camera_cost(n_frames: int = 20) -> tuple[float, float, int]:
-    """(render ms, JPEG encode ms) per image, CPU time, over the front cameras of n_frames frames of one log."""
+def _background_per_pixel(width: int, height: int, camera_height_m: float):
+    """The renderer's background before it was banded: per pixel (elevation and slant range of each pixel's
+    ray), built once and copied per image."""
+    from PIL import Image
+    from pipelines.synth import camera as cam
+
+    rot, _ = cam.camera_extrinsics("CAM_F0")  # level cameras: the same background for every camera
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.INTRINSICS).T @ rot.T
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    sky = np.clip(np.arcsin(np.clip(d[..., 2], -1, 1)) / 0.6, 0, 1)[..., None]
+    img = (1 - sky) * np.asarray(cam.SKY_HORIZON) + sky * np.asarray(cam.SKY_ZENITH)
+    ground = d[..., 2] < -1e-6
+    with np.errstate(divide="ignore"):
+        haze = np.clip(np.where(ground, camera_height_m / np.maximum(-d[..., 2], 1e-9), np.inf) / 1500.0, 0, 1)
+    img = np.where(ground[..., None], (1 - haze[..., None]) * np.asarray(cam.TERRAIN) + haze[..., None]
+                   * np.asarray(cam.HAZE), img)
+    return Image.fromarray(np.ascontiguousarray(img.astype(np.uint8)))
+
+
+def render_frame_before(scene, ego_pose, objects, t_s, names, cfg, background) -> dict:
+    """The renderer before this pass, on the same camera-frame polygons (`camera_views`): the per-pixel
+    background copied per image, then per polygon a near-plane clip (when it crosses the plane), a projection
+    and a fill; a fresh image each (no memory reuse)."""
+    from PIL import ImageDraw
+    from pipelines.synth import camera as cam
+
+    fx, cx, fy, cy = cam.INTRINSICS[0, 0], cam.INTRINSICS[0, 2], cam.INTRINSICS[1, 1], cam.INTRINSICS[1, 2]
+    w, h, near = cfg.width_px, cfg.height_px, cfg.near_m
+    out = {}
+    for name, views in cam.camera_views(scene, ego_pose, objects, t_s, names, cfg).items():
+        img = background.copy()
+        draw = ImageDraw.Draw(img)
+        for q, offsets, colours in views:
+            for i in range(len(offsets) - 1):
+                poly = q[offsets[i]:offsets[i + 1]]
+                z = poly[:, 2]
+                x, y = fx * poly[:, 0] + cx * z, fy * poly[:, 1] + cy * z  # u z, v z
+                if z.max() < near or x.max() < 0 or (x - w * z).min() > 0 or y.max() < 0 or (y - h * z).min() > 0:
+                    continue
+                c = cam.clip_near(poly, near) if z.min() < near else poly
+                if len(c) >= 3:
+                    pts = np.stack([fx * c[:, 0] / c[:, 2] + cx, fy * c[:, 1] / c[:, 2] + cy], 1)
+                    draw.polygon(pts.ravel().tolist(), fill=tuple(colours[i].tolist()))
+        out[name] = img
+    return out
+
+
+def camera_cost(n_frames: int = 20) -> dict[str, float]:
+    """CPU ms per image of the renderer before this pass and now, and of the JPEG encode (and its size), over
+    the front cameras of n_frames frames of one log of the demo world, measured in turn in one process."""
     from pipelines.scenes.images import encode_jpeg
-    from pipelines.synth.camera import FRONT_CAMERAS, render_frame, scene_geometry
+    from pipelines.synth.camera import FRONT_CAMERAS, image_memory_reuse, render_frame, scene_geometry
     from pipelines.synth.world import frame_time_s
 
-    cfg = SynthConfig()
-    net = network_for("us-nv-las-vegas-strip", cfg.seed, cfg.network)
-    wcfg = dataclasses.replace(cfg.world_config(), frames_per_log=n_frames, lidar=False)
-    sim = simulate_log(net, wcfg, np.random.default_rng([0, 0]))
+    cfg = SynthConfig(logs=48, frames_per_log=n_frames, cameras="front")
+    net = network_for(city_of(1, cfg.maps), cfg.seed, cfg.network)
+    wcfg = dataclasses.replace(cfg.world_config(), lidar=False)
+    sim = simulate_log(net, wcfg, np.random.default_rng([cfg.seed, 1]))
     scene = scene_geometry(net, wcfg.camera)
-    render_frame(scene, sim.ego[sim.frame_steps[0], :3], sim.frames_objects[0], 0.0, FRONT_CAMERAS)  # warm
-    t_render = t_encode = 0.0
-    n = 0
-    for f, st in enumerate(sim.frame_steps):
-        t = time.process_time()
-        images = render_frame(scene, sim.ego[st, :3], sim.frames_objects[f], frame_time_s(sim, wcfg, f),
-                              FRONT_CAMERAS, wcfg.camera)
-        t_render += time.process_time() - t
-        t = time.process_time()
-        for image in images.values():
-            encode_jpeg(image, wcfg.camera.jpeg_quality)
-        t_encode += time.process_time() - t
-        n += len(images)
-    return 1e3 * t_render / n, 1e3 * t_encode / n, n
+    background = _background_per_pixel(wcfg.camera.width_px, wcfg.camera.height_px, 1.6)
+    frames = [(sim.ego[st, :3], sim.frames_objects[f], frame_time_s(sim, wcfg, f))
+              for f, st in enumerate(sim.frame_steps)]
+    n = len(frames) * len(FRONT_CAMERAS)
+
+    def run(render) -> tuple[float, float, float]:
+        t_render = t_encode = size = 0.0
+        for pose, objs, t_s in frames:
+            t = time.process_time()
+            images = render(pose, objs, t_s)
+            t_render += time.process_time() - t
+            t = time.process_time()
+            size += sum(len(encode_jpeg(im, wcfg.camera.jpeg_quality)) for im in images.values())
+            t_encode += time.process_time() - t
+            del images
+        return 1e3 * t_render / n, 1e3 * t_encode / n, size / n / 1e3
+
+    before = run(lambda p, o, t: render_frame_before(scene, p, o, t, FRONT_CAMERAS, wcfg.camera, background))
+    with image_memory_reuse(2 * len(FRONT_CAMERAS) + 1):
+        after = run(lambda p, o, t: render_frame(scene, p, o, t, FRONT_CAMERAS, wcfg.camera))
+    return {"n": n, "render_before_ms": before[0], "encode_before_ms": before[1], "render_ms": after[0],
+            "encode_ms": after[1], "jpeg_kb": after[2], "quality": wcfg.camera.jpeg_quality}
 
 
 def main() -> None:
@@ -165,9 +222,13 @@ def main() -> None:
               f"{walls[label]:.1f} s ({ratio:.2f}x the first), {c['images']} images, {size_mb:.0f} MB written")
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)
-    render_ms, encode_ms, n = camera_cost()
-    print(f"camera image: render {render_ms:.1f} ms + JPEG {encode_ms:.1f} ms = {render_ms + encode_ms:.1f} ms CPU "
-          f"per 1920 x 1080 image ({n} images, one process); goal: the demo world with images < 2x without")
+    c = camera_cost()
+    print(f"camera image, CPU per 1920 x 1080 image ({c['n']} images of the demo world, one process): before "
+          f"render {c['render_before_ms']:.1f} ms + JPEG {c['encode_before_ms']:.1f} ms = "
+          f"{c['render_before_ms'] + c['encode_before_ms']:.1f} ms; now render {c['render_ms']:.1f} ms + JPEG "
+          f"{c['encode_ms']:.1f} ms = {c['render_ms'] + c['encode_ms']:.1f} ms "
+          f"({(c['render_before_ms'] + c['encode_before_ms']) / (c['render_ms'] + c['encode_ms']):.2f}x); "
+          f"JPEG q{c['quality']} 4:2:0, {c['jpeg_kb']:.0f} kB per image")
     t_vec, t_naive, n_vec, n_naive = lidar_baseline()
     print(f"lidar caster: vectorised {t_vec * 1e3:.1f} ms/sweep vs naive per-ray Python {t_naive * 1e3:.0f} ms/sweep "
           f"({t_naive / t_vec:.0f}x; points {n_vec} vs {n_naive})")

@@ -1,9 +1,9 @@
 """Camera images of the synthetic world: a vectorised polygon renderer with NAVSIM's pinhole camera model.
 
 What it computes: for each camera of the rig (the 8 nuPlan cameras, 1920 x 1080 RGB) the image of one
-frame: sky and terrain (one background per camera), sidewalks, carparks, the paved shoulders (lighter),
-the lanes and intersections (darker), lane markings (white dashed lines
-between lanes of one direction, a yellow centre line -- dashed on two-lane roads, double solid on wider
+frame: sky and terrain (banded by elevation, the same for every camera of the level rig), sidewalks,
+carparks, the paved shoulders (lighter), the lanes and intersections (darker), lane markings (white dashed
+lines between lanes of one direction, a yellow centre line -- dashed on two-lane roads, double solid on wider
 ones --, white edge lines, white stop lines at signalised junctions, zebra crosswalks), the frame's objects
 as shaded boxes in class colours (a vehicle's front face lighter), and a signal head hung above every lane
 at the far side of each signalised junction, facing the approach, its lamp lit in the state of the lane's
@@ -19,13 +19,14 @@ coefficients written with them are zero). A pixel (u, v) covers [u, u + 1) x [v,
 How: every surface is a planar world polygon. Under a pinhole projection straight edges stay straight, so
 a polygon is drawn exactly by projecting its vertices -- after clipping it against the near plane
 q_z >= near_m (Sutherland-Hodgman against one plane) -- and filling the projected polygon (Pillow). The
-transforms, the culling (behind the camera, off screen, back faces) and the painter's order (ground layers
-bottom-up, then objects and signal heads far to near) are array operations over all polygons of a frame;
-only the fill calls run per drawn polygon. Units: metres, radians, pixels; the city's UTM frame.
+transforms, the culling (behind the camera, off screen, back faces), the near-plane clipping and the
+painter's order (ground layers bottom-up, then objects and signal heads far to near) are array operations
+over all polygons of a frame; only the fill calls run per drawn polygon. Units: metres, radians, pixels; the city's UTM frame.
 """
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -432,83 +433,186 @@ def frame_polygons(scene: SceneGeometry, ego_xy: np.ndarray, objects: dict[str, 
                          item_xyz=np.concatenate(item_xyz).reshape(-1, 3))
 
 
+def clip_near_soup(q: np.ndarray, offsets: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sutherland-Hodgman clip of P polygons at once against the plane q_z >= near.
+
+    Every vertex is kept when in front and followed by the crossing point of its edge to the next vertex when
+    that edge crosses the plane (the one-plane Sutherland-Hodgman rule, vertex order kept).
+
+    Args:
+        q: (V, 3) camera-frame vertices; offsets: (P + 1,) CSR offsets, every polygon with >= 1 vertex.
+    Returns:
+        (V', 3) clipped vertices and their (P + 1,) offsets; a polygon wholly behind the plane has 0 vertices,
+        one wholly in front keeps its vertices bit for bit.
+    """
+    counts = np.diff(offsets)
+    idx = np.arange(len(q))
+    nxt = idx + 1
+    nxt[offsets[1:] - 1] = offsets[:-1]  # the last vertex of a polygon joins its first
+    z, zn = q[:, 2], q[nxt, 2]
+    inside = z >= near
+    cut = inside != (zn >= near)
+    out = np.empty((len(q), 2, 3))
+    out[:, 0] = q
+    t = (near - z[cut]) / (zn[cut] - z[cut])
+    out[cut, 1] = q[cut] + t[:, None] * (q[nxt[cut]] - q[cut])
+    keep = np.stack([inside, cut], axis=1)  # (V, 2): the vertex itself, then its crossing point
+    per_vertex = keep.sum(axis=1)
+    new_counts = np.add.reduceat(per_vertex, offsets[:-1]) if len(counts) else np.zeros(0, np.int64)
+    return out[keep], np.concatenate([[0], np.cumsum(new_counts)]).astype(np.int64)
+
+
 def clip_near(poly: np.ndarray, near: float) -> np.ndarray:
-    """Sutherland-Hodgman clip of one polygon against the plane q_z >= near.
+    """Sutherland-Hodgman clip of one polygon against the plane q_z >= near (`clip_near_soup` of one).
 
     Args:
         poly: (n, 3) camera-frame vertices. Returns: (m, 3), m = 0 when nothing is in front.
     """
-    n = len(poly)
-    nxt = np.concatenate([poly[1:], poly[:1]])
-    z, zn = poly[:, 2], nxt[:, 2]
-    inside, n_in = z >= near, zn >= near
-    cut = inside != n_in
-    out = np.empty((n, 2, 3))
-    out[:, 0] = poly
-    t = (near - z[cut]) / (zn[cut] - z[cut])
-    out[cut, 1] = poly[cut] + t[:, None] * (nxt[cut] - poly[cut])
-    keep = np.stack([inside, cut], axis=1)
-    return out[keep]
+    poly = np.asarray(poly, dtype=np.float64)
+    return clip_near_soup(poly, np.array([0, len(poly)], dtype=np.int64), near)[0]
 
 
-@lru_cache(maxsize=16)
-def _background(name: str, width: int, height: int):
-    """A camera's sky (gradient by elevation) and terrain (hazy with distance), a PIL RGB image."""
+#: steps of the sky's and the terrain's colour blends
+BACKGROUND_LEVELS = 16
+
+
+@lru_cache(maxsize=8)
+def background_runs(width: int, height: int, camera_height_m: float) -> tuple[tuple[int, int, tuple[int, int, int]], ...]:
+    """The sky (a gradient by elevation) and the terrain (hazy with distance) of a level camera, as row runs.
+
+    The rig's cameras look horizontally, so the horizon is the row through the principal point and the
+    background of a row is taken at the image's centre column: the elevation of row v (pixel centre v + 0.5)
+    is atan(-(v + 0.5 - c_y) / f_y); above the horizon the sky blends from SKY_HORIZON to SKY_ZENITH over
+    0.6 rad, below it the terrain blends into HAZE over a 1500 m slant range from a camera at
+    `camera_height_m`, both blends in BACKGROUND_LEVELS steps (bands of a few colour levels each: a few dozen
+    rectangle fills instead of a per-pixel image copied per frame). Returns:
+        ((v0, v1, colour), ...): rows v0 <= v < v1 share an RGB colour; the runs tile 0..height in order.
+    """
+    fy, cy = INTRINSICS[1, 1], INTRINSICS[1, 2]
+    down = (np.arange(height) + 0.5 - cy) / fy  # (H,) camera y of the centre column's ray at z = 1
+    dz = -down / np.sqrt(1.0 + down ** 2)  # (H,) ego-frame z of the unit ray
+    elev = np.arcsin(np.clip(dz, -1.0, 1.0))
+    sky = np.round(np.clip(elev / 0.6, 0, 1) * BACKGROUND_LEVELS)[:, None] / BACKGROUND_LEVELS
+    colour = (1 - sky) * np.asarray(SKY_HORIZON) + sky * np.asarray(SKY_ZENITH)
+    ground = dz < -1e-6
+    with np.errstate(divide="ignore"):
+        dist = np.where(ground, camera_height_m / np.maximum(-dz, 1e-9), np.inf)
+    haze = np.round(np.clip(dist / 1500.0, 0, 1) * BACKGROUND_LEVELS)[:, None] / BACKGROUND_LEVELS
+    colour = np.where(ground[:, None], (1 - haze) * np.asarray(TERRAIN) + haze * np.asarray(HAZE), colour)
+    rows = colour.astype(np.uint8)
+    change = np.nonzero(np.any(rows[1:] != rows[:-1], axis=1))[0] + 1
+    bounds = np.concatenate([[0], change, [height]]).tolist()
+    return tuple((a, b, tuple(rows[a].tolist())) for a, b in zip(bounds[:-1], bounds[1:]))
+
+
+def _background(width: int, height: int, camera_height_m: float):
+    """A new PIL RGB image holding the background (`background_runs`): one fill per run (the runs tile the
+    image, so it is allocated without a fill)."""
     from PIL import Image
 
-    rot, trans = camera_extrinsics(name)
-    kinv = np.linalg.inv(INTRINSICS)
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    d_cam = np.stack([u, v, np.ones_like(u)], -1) @ kinv.T  # (H, W, 3)
-    d = d_cam @ rot.T  # ego frame directions
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    elev = np.arcsin(np.clip(d[..., 2], -1, 1))
-    sky = np.clip(elev / 0.6, 0, 1)[..., None]
-    img = (1 - sky) * np.asarray(SKY_HORIZON) + sky * np.asarray(SKY_ZENITH)
-    ground = d[..., 2] < -1e-6
-    with np.errstate(divide="ignore"):
-        dist = np.where(ground, trans[2] / np.maximum(-d[..., 2], 1e-9), np.inf)
-    haze = np.clip(dist / 1500.0, 0, 1)[..., None]
-    terr = (1 - haze) * np.asarray(TERRAIN) + haze * np.asarray(HAZE)
-    img = np.where(ground[..., None], terr, img)
-    return Image.fromarray(np.ascontiguousarray(img.astype(np.uint8)))
+    img = Image.new("RGB", (width, height), None)
+    for v0, v1, colour in background_runs(width, height, camera_height_m):
+        img.paste(colour, (0, v0, width, v1))
+    return img
 
 
-def _draw_polygons(draw, q: np.ndarray, offsets: np.ndarray, colours: list[tuple[int, int, int]],
+@contextmanager
+def image_memory_reuse(n_images: int):
+    """Inside the block, Pillow keeps the memory of up to `n_images` freed images (its block cache) for the
+    next ones: a new 1920 x 1080 image then takes a freed image's pages instead of faulting in 8 MB of fresh
+    ones, which costs more than rendering the image (measured: about 8 ms of the 10 ms a background took on a
+    loaded 2-core machine). Use it around a loop that renders and drops images, with n_images >= the images
+    alive at once; on exit Pillow's setting is restored (and the cached memory released).
+    """
+    from PIL import Image
+
+    before = Image.core.get_blocks_max()
+    Image.core.set_blocks_max(max(before, int(n_images)))
+    try:
+        yield
+    finally:
+        Image.core.set_blocks_max(before)
+
+
+def _draw_polygons(draw, q: np.ndarray, offsets: np.ndarray, colours: np.ndarray,
                    intrinsics: np.ndarray, near: float, width: int, height: int) -> int:
-    """Project camera-frame polygons (CSR: q (V, 3), offsets (P + 1,)) and fill them in order; returns the
-    number of polygons drawn."""
+    """Project camera-frame polygons (CSR: q (V, 3), offsets (P + 1,), colours (P, 3) uint8) and fill them in
+    order; returns the number of polygons drawn.
+
+    Culled first, as array operations: polygons wholly behind the near plane or wholly beyond one side plane
+    of the view frustum (the side planes pass through the camera centre, so "every vertex beyond one side
+    plane" is a linear test that holds for vertices behind the camera too). The rest are clipped at the near
+    plane (`clip_near_soup`) and projected together; only the fills run per polygon."""
     P = len(offsets) - 1
     if P == 0:
         return 0
     starts = offsets[:-1]
     z = q[:, 2]
-    zmin = np.minimum.reduceat(z, starts)
-    zmax = np.maximum.reduceat(z, starts)
-    front = zmin >= near
-    # frustum side planes pass through the camera centre, so "every vertex beyond one side plane" is a
-    # linear test that holds for vertices behind the camera too: such polygons are invisible
     fx, cx, fy, cy = intrinsics[0, 0], intrinsics[0, 2], intrinsics[1, 1], intrinsics[1, 2]
     xu, yv = fx * q[:, 0] + intrinsics[0, 1] * q[:, 1], fy * q[:, 1]
     outside = (np.maximum.reduceat(xu + cx * z, starts) < 0) | (np.minimum.reduceat(xu + (cx - width) * z, starts) > 0) \
         | (np.maximum.reduceat(yv + cy * z, starts) < 0) | (np.minimum.reduceat(yv + (cy - height) * z, starts) > 0)
-    cross = (zmax >= near) & ~front & ~outside
-    zz = np.maximum(z, near)
-    uv = np.stack([xu / zz + cx, yv / zz + cy], 1)
-    on = front & ~outside
+    visible = (np.maximum.reduceat(z, starts) >= near) & ~outside
+    sel = np.nonzero(visible)[0]
+    if len(sel) == 0:
+        return 0
+    counts = offsets[sel + 1] - offsets[sel]
+    sub_off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    idx = np.repeat(offsets[sel] - sub_off[:-1], counts) + np.arange(int(sub_off[-1]))
+    c, c_off = clip_near_soup(q[idx], sub_off, near)
+    uv = np.stack([(fx * c[:, 0] + intrinsics[0, 1] * c[:, 1]) / c[:, 2] + cx, fy * c[:, 1] / c[:, 2] + cy], 1)
+    flat = uv.ravel().tolist()
+    bounds = (2 * c_off).tolist()
+    cols = [tuple(x) for x in colours[sel].tolist()]
     drawn = 0
-    for i in np.nonzero(on | cross)[0].tolist():
-        a, b = offsets[i], offsets[i + 1]
-        if cross[i]:
-            c = clip_near(q[a:b], near)
-            if len(c) < 3:
-                continue
-            pts = np.stack([(fx * c[:, 0] + intrinsics[0, 1] * c[:, 1]) / c[:, 2] + cx, fy * c[:, 1] / c[:, 2] + cy], 1)
-        else:
-            pts = uv[a:b]
-        draw.polygon(pts.ravel().tolist(), fill=colours[i])
-        drawn += 1
+    for i in range(len(sel)):
+        a, b = bounds[i], bounds[i + 1]
+        if b - a >= 6:  # >= 3 vertices in front of the near plane
+            draw.polygon(flat[a:b], fill=cols[i])
+            drawn += 1
     return drawn
+
+
+def camera_views(scene: SceneGeometry, ego_pose: np.ndarray, objects: dict[str, np.ndarray], t_s: float,
+                 names: tuple[str, ...], cfg: CameraConfig = CameraConfig()
+                 ) -> dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """What each camera of one frame draws, in the camera frame and in painter's order (`render_frame`).
+
+    Args: as `render_frame`.
+    Returns:
+        camera name -> [(q (V, 3) camera-frame vertices, offsets (P + 1,), colours (P, 3) uint8), ...]: the
+        ground polygons within ground_range_m (layer order), then the object and signal-head faces that face
+        the camera (far items first, an item's faces in their order); not yet culled or clipped.
+    """
+    ex, ey, yaw = (float(x) for x in ego_pose[:3])
+    c, s = math.cos(yaw), math.sin(yaw)
+    r_ego = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # ego -> world rotation
+    origin = np.array([ex, ey, 0.0])
+    g = scene.ground
+    R = cfg.ground_range_m
+    ground = g.select((g.bbox[:, 0] < ex + R) & (g.bbox[:, 2] > ex - R) & (g.bbox[:, 1] < ey + R)
+                      & (g.bbox[:, 3] > ey - R))
+    fp = frame_polygons(scene, np.array([ex, ey]), objects, t_s, cfg)
+    starts = fp.offsets[:-1]
+    counts = np.diff(fp.offsets)
+    centroid = np.add.reduceat(fp.verts, starts, axis=0) / counts[:, None] if len(starts) else np.zeros((0, 3))
+    out = {}
+    for name in names:
+        rot, trans = camera_extrinsics(name)
+        m = rot.T @ r_ego.T  # world -> camera rotation: q = R^T (R_ego^T (p - origin) - t)
+        cam_w = origin + r_ego @ trans  # camera centre in the world
+        views = [((ground.verts - cam_w) @ m.T, ground.offsets, ground.colours)]
+        if len(starts):
+            facing = np.einsum("pk,pk->p", fp.normals, cam_w - centroid) > 0.0
+            dist = np.linalg.norm(fp.item_xyz - cam_w, axis=1)[fp.item]  # (P,) depth of each face's item
+            order = np.lexsort((np.arange(len(starts)), -dist))  # far items first, an item's faces in order
+            order = order[facing[order]]
+            sub_counts = counts[order]
+            sub_off = np.concatenate([[0], np.cumsum(sub_counts)]).astype(np.int64)
+            idx = np.repeat(fp.offsets[order] - sub_off[:-1], sub_counts) + np.arange(int(sub_off[-1]))
+            views.append(((fp.verts[idx] - cam_w) @ m.T, sub_off, fp.colours[order]))
+        out[name] = views
+    return out
 
 
 def render_frame(scene: SceneGeometry, ego_pose: np.ndarray, objects: dict[str, np.ndarray], t_s: float,
@@ -522,42 +626,16 @@ def render_frame(scene: SceneGeometry, ego_pose: np.ndarray, objects: dict[str, 
         t_s: simulation time of the frame (signal states).
         names: camera names (keys of CAMERA_RIG).
     Returns:
-        camera name -> PIL RGB image of cfg.width_px x cfg.height_px.
+        camera name -> PIL RGB image of cfg.width_px x cfg.height_px (a new image per call; render many
+        inside `image_memory_reuse`).
     """
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
-    ex, ey, yaw = (float(x) for x in ego_pose[:3])
-    c, s = math.cos(yaw), math.sin(yaw)
-    r_ego = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # ego -> world rotation
-    origin = np.array([ex, ey, 0.0])
-    g = scene.ground
-    R = cfg.ground_range_m
-    ground = g.select((g.bbox[:, 0] < ex + R) & (g.bbox[:, 2] > ex - R) & (g.bbox[:, 1] < ey + R)
-                      & (g.bbox[:, 3] > ey - R))
-    ground_cols = [tuple(x) for x in ground.colours.tolist()]
-    fp = frame_polygons(scene, np.array([ex, ey]), objects, t_s, cfg)
-    starts = fp.offsets[:-1]
-    counts = np.diff(fp.offsets)
-    centroid = np.add.reduceat(fp.verts, starts, axis=0) / counts[:, None] if len(starts) else np.zeros((0, 3))
     out = {}
-    for name in names:
-        rot, trans = camera_extrinsics(name)
-        m = rot.T @ r_ego.T  # world -> camera rotation: q = R^T (R_ego^T (p - origin) - t)
-        cam_w = origin + r_ego @ trans  # camera centre in the world
-        img = _background(name, cfg.width_px, cfg.height_px).copy()
+    for name, views in camera_views(scene, ego_pose, objects, t_s, names, cfg).items():
+        img = _background(cfg.width_px, cfg.height_px, CAMERA_RIG[name][1][2])
         draw = ImageDraw.Draw(img)
-        _draw_polygons(draw, (ground.verts - cam_w) @ m.T, ground.offsets, ground_cols, INTRINSICS, cfg.near_m,
-                       cfg.width_px, cfg.height_px)
-        if len(starts):
-            facing = np.einsum("pk,pk->p", fp.normals, cam_w - centroid) > 0.0
-            dist = np.linalg.norm(fp.item_xyz - cam_w, axis=1)[fp.item]  # (P,) depth of each face's item
-            order = np.lexsort((np.arange(len(starts)), -dist))  # far items first, an item's faces in order
-            order = order[facing[order]]
-            sub_counts = counts[order]
-            sub_off = np.concatenate([[0], np.cumsum(sub_counts)]).astype(np.int64)
-            idx = np.repeat(fp.offsets[order] - sub_off[:-1], sub_counts) + np.arange(int(sub_off[-1]))
-            cols = [tuple(x) for x in fp.colours[order].tolist()]
-            _draw_polygons(draw, (fp.verts[idx] - cam_w) @ m.T, sub_off, cols, INTRINSICS, cfg.near_m,
-                           cfg.width_px, cfg.height_px)
+        for q, offsets, colours in views:
+            _draw_polygons(draw, q, offsets, colours, INTRINSICS, cfg.near_m, cfg.width_px, cfg.height_px)
         out[name] = img
     return out

@@ -54,7 +54,7 @@ from pipelines.scenes.maps import write_map_root
 from pipelines.scenes.model import MAP_LOCATIONS, Log
 from pipelines.scenes.pcd import write_pcd
 from .behaviour import SITUATIONS, scene_situations, situation_shares
-from .camera import camera_names
+from .camera import camera_names, image_memory_reuse
 from .mapwrite import network_layers
 from .navsplits import SCORES_NAME, WINDOWS, NavFilterTask, nav_filter, score_log, write_scores
 from .roads import NetworkConfig, RoadNetwork, build_network
@@ -153,9 +153,11 @@ def generate_log(task: LogTask) -> dict[str, Any]:
         for fr, pts in zip(frames, sweeps):
             write_pcd(sensor_root / fr.lidar_path, pts, fsync=False)
             n_points += int(pts.shape[1])
-    for path, image in camera_images(net, sim, frames, wcfg):
-        write_jpeg(sensor_root / path, image, wcfg.camera.jpeg_quality, fsync=False)
-        n_images += 1
+    # a frame's images and the next frame's are alive at once while the generator renders the next
+    with image_memory_reuse(2 * len(wcfg.cameras) + 1):
+        for path, image in camera_images(net, sim, frames, wcfg):
+            write_jpeg(sensor_root / path, image, wcfg.camera.jpeg_quality, fsync=False)
+            n_images += 1
     write_log(root / "navsim_logs" / DATA_SPLIT / f"{name}.pkl", Log(name=name, frames=tuple(frames)))
     cmd = np.stack([f.driving_command for f in frames]).sum(axis=0)
     turns = [net.lanes[int(f)].turn if net.lanes[int(f)].kind == "connector" else "" for f in sim.ego_lane]
