@@ -34,6 +34,12 @@ SCORES_NAME = "nav_scene_scores.parquet"
 WINDOWS = SceneFilter(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True)
 
 
+def keep_window(cv_pdms: float, human_pdms: float) -> bool:
+    """NAVSIM's selection rule for one window: constant velocity fails (PDMS < 0.8) and the logged trajectory
+    passes (PDMS >= 0.8); a window with a NaN score (not scored) is not kept."""
+    return bool(cv_pdms < CV_PDMS_BELOW and human_pdms >= HUMAN_PDMS_AT_LEAST)
+
+
 def constant_velocity_poses(ego_velocity: np.ndarray, num_poses: int = 8, interval_s: float = 0.5) -> np.ndarray:
     """NAVSIM's ConstantVelocityAgent: (n, 3) poses (k * dt * |v|, 0, 0), k = 1..n, in the ego frame."""
     speed = float(np.hypot(ego_velocity[0], ego_velocity[1]))
@@ -73,7 +79,7 @@ def score_log(task: NavFilterTask) -> list[dict[str, Any]]:
         score = score_trajectories(ctx, poses, 0.5, cfg).score
         cv, human = float(score[0]), float(score[1])
         rows.append({"token": w.token, "log_name": log.name, "cv_pdms": cv, "human_pdms": human,
-                     "kept": bool(cv < CV_PDMS_BELOW and human >= HUMAN_PDMS_AT_LEAST)})
+                     "kept": keep_window(cv, human)})
     return rows
 
 

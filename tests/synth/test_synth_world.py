@@ -23,7 +23,7 @@ from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
 from pipelines.synth.mapwrite import drivable_union, network_layers
-from pipelines.synth.navsplits import SCORES_NAME, constant_velocity_poses
+from pipelines.synth.navsplits import SCORES_NAME, constant_velocity_poses, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
@@ -323,6 +323,45 @@ def test_nav_splits_follow_navsims_rule(world):
         assert tokens == kept and split.scene_filter.frame_interval == 1
     counts = read_manifest(world, stage="synth").counts
     assert counts["synth_navtrain_scenes"] + counts["synth_navtest_scenes"] == sum(r["kept"] for r in scores)
+
+
+def test_nav_split_scores_are_v1_pdms_of_constant_velocity_and_the_log(world):
+    """Every recorded window score is recomputed from the public scorer: a fresh v1 metric cache per scene
+    (NAVSIM v1.1) and, each scored alone, NAVSIM's ConstantVelocityAgent (the current speed |v| along the
+    current heading, 8 poses at 0.5 s) and the logged future; a change of agent, version or cache shows."""
+    from pipelines.core.errors import CddriveError
+    from pipelines.pdm.cache import MetricCacheConfig, build_context
+    from pipelines.pdm.config import get_config
+    from pipelines.pdm.scorer import score_trajectories
+    from pipelines.synth.navsplits import WINDOWS
+
+    recorded = {r["token"]: r for r in pq.read_table(world / "splits" / SCORES_NAME).to_pylist()}
+    log = read_log(list_logs(world / "navsim_logs" / "synth")[0])
+    nmap = load_map(world / "maps", log.map_location)
+    checked = 0
+    for w in scene_windows(log, WINDOWS):
+        r = recorded[w.token]
+        try:
+            ctx = build_context(w, nmap, MetricCacheConfig(version="v1"))
+        except CddriveError:
+            assert np.isnan(r["cv_pdms"]) and np.isnan(r["human_pdms"]) and not r["kept"]
+            continue
+        vx, vy = np.asarray(w.current_frame.ego_dynamic_state)[:2]
+        cv = np.zeros((1, 8, 3))
+        cv[0, :, 0] = 0.5 * np.arange(1, 9) * np.hypot(vx, vy)
+        (cv_pdms,) = score_trajectories(ctx, cv, 0.5, get_config("v1")).score
+        (human_pdms,) = score_trajectories(ctx, w.future_trajectory(8)[None], 0.5, get_config("v1")).score
+        assert np.isclose(r["cv_pdms"], cv_pdms, rtol=0, atol=1e-12)
+        assert np.isclose(r["human_pdms"], human_pdms, rtol=0, atol=1e-12)
+        assert r["kept"] == bool(cv_pdms < 0.8 and human_pdms >= 0.8)
+        checked += 1
+    assert checked > 0
+
+
+def test_nav_rule_boundaries():
+    assert keep_window(0.7999, 0.8) and keep_window(0.0, 1.0)
+    assert not keep_window(0.8, 1.0) and not keep_window(0.5, 0.7999)
+    assert not keep_window(float("nan"), 1.0) and not keep_window(0.5, float("nan"))
 
 
 def test_constant_velocity_agent_poses():
