@@ -2,11 +2,13 @@
 48 logs x 40 frames with LiDAR, 2 workers).
 
 Measured in the same run: the world without camera images and without the challenging splits (what synth
-wrote before images existed), with the front cameras (CAM_L0, CAM_F0, CAM_R0: the default), and with the
-challenging splits selected too; the renderer's cost per image (render and JPEG encode, CPU time in one
-process); and the LiDAR ray caster against a naive per-ray Python caster (same geometry, same sweeps,
-noise off).
+wrote before images existed), with the front cameras (CAM_L0, CAM_F0, CAM_R0), and with the challenging
+splits selected (`--worlds` picks the runs); the renderer's CPU cost per image in one process, before this
+pass (per-pixel background copied per image, per-polygon clipping, fresh image memory) and now, on the same
+frames, with the JPEG encode and its size; and the LiDAR ray caster against a naive per-ray Python caster
+(same geometry, same sweeps, noise off).
 Usage: python benchmarks/bench_synth.py [--logs 48] [--frames 40] [--workers 2] [--out DIR]
+       [--worlds none:off,front:off,none:on]
 """
 from __future__ import annotations
 
@@ -204,22 +206,27 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--worlds", default="none:off,front:off,none:on",
+                    help="comma-separated cameras:nav-splits runs (cameras none|front|all, nav off|on), in order; "
+                         "ratios are to the first (repeat it last to see the machine's drift)")
     args = ap.parse_args()
     base = args.out or Path(tempfile.mkdtemp(prefix="bench_synth_"))
-    walls = {}
-    for label, cameras, nav in (("no images, no nav splits (before)", "none", False),
-                                ("front cameras", "front", False),
-                                ("front cameras + nav splits (default)", "front", True)):
-        out = base / f"{cameras}_{int(nav)}"
-        cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav)
+    runs = [tuple(w.split(":")) for w in args.worlds.split(",")]
+    first = None
+    for k, (cameras, nav) in enumerate(runs):
+        out = base / f"{k}_{cameras}_{nav}"
+        cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav == "on")
         t0 = time.perf_counter()
         summary = generate_world(cfg, out, ExecutorConfig(workers=args.workers), overwrite=True)
-        walls[label] = time.perf_counter() - t0
+        wall = time.perf_counter() - t0
+        first = first or wall
         c = summary["counts"]
         size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
-        ratio = walls[label] / walls["no images, no nav splits (before)"]
-        print(f"synth {label}: {c['logs']} logs x {args.frames} frames, lidar on, {args.workers} workers: "
-              f"{walls[label]:.1f} s ({ratio:.2f}x the first), {c['images']} images, {size_mb:.0f} MB written")
+        nav_note = (f", {c.get('synth_navtrain_scenes', 0)} + {c.get('synth_navtest_scenes', 0)} nav scenes"
+                    if nav == "on" else "")
+        print(f"synth cameras {cameras}, nav splits {nav}: {c['logs']} logs x {args.frames} frames, lidar on, "
+              f"{args.workers} workers: {wall:.1f} s ({wall / first:.2f}x the first), {c['images']} images"
+              f"{nav_note}, {size_mb:.0f} MB written", flush=True)
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)
     c = camera_cost()
