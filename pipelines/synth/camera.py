@@ -506,13 +506,16 @@ def background_runs(width: int, height: int, camera_height_m: float) -> tuple[tu
 
 
 def _background(width: int, height: int, camera_height_m: float):
-    """A new PIL RGB image holding the background (`background_runs`): one fill per run (the runs tile the
-    image, so it is allocated without a fill)."""
+    """A new PIL RGB image holding the background (`background_runs`): created filled with the colour of the
+    tallest run (one pass; an image created without a colour is zeroed, a pass more), the other runs pasted."""
     from PIL import Image
 
-    img = Image.new("RGB", (width, height), None)
-    for v0, v1, colour in background_runs(width, height, camera_height_m):
-        img.paste(colour, (0, v0, width, v1))
+    runs = background_runs(width, height, camera_height_m)
+    tallest = max(range(len(runs)), key=lambda k: runs[k][1] - runs[k][0])
+    img = Image.new("RGB", (width, height), runs[tallest][2])
+    for k, (v0, v1, colour) in enumerate(runs):
+        if k != tallest:
+            img.paste(colour, (0, v0, width, v1))
     return img
 
 
