@@ -142,3 +142,38 @@ def test_near_plane_clip_keeps_the_front_part():
     assert np.allclose(sorted(out[:, 2]), [1.0, 1.0, 4.0, 4.0])
     assert len(cam.clip_near(tri - [0, 0, 10], 1.0)) == 0
     assert np.array_equal(cam.clip_near(tri + [0, 0, 10], 1.0), tri + [0, 0, 10])
+
+
+def test_near_plane_clip_of_a_soup_keeps_each_polygon_apart():
+    """Three polygons in one CSR soup: wholly in front (kept bit for bit), wholly behind (gone), crossing
+    (the front part, vertex order kept: a kept vertex, then the crossing point of its edge)."""
+    front = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 3.0], [0.0, 1.0, 2.5]])
+    behind = front - [0, 0, 5]
+    cross = np.array([[0.0, 0.0, -2.0], [1.0, 0.0, 4.0], [-1.0, 0.0, 4.0]])
+    q = np.concatenate([front, behind, cross])
+    out, off = cam.clip_near_soup(q, np.array([0, 3, 6, 9]), 1.0)
+    assert off.tolist() == [0, 3, 3, 7]
+    assert np.array_equal(out[:3], front)
+    # edge 0 -> 1 crosses z = 1 at t = 0.5, vertex 1, vertex 2, edge 2 -> 0 crosses at t = 0.5
+    assert np.allclose(out[3:], [[0.5, 0.0, 1.0], [1.0, 0.0, 4.0], [-1.0, 0.0, 4.0], [-0.5, 0.0, 1.0]])
+
+
+def test_background_bands_tile_the_image_with_the_horizon_at_the_principal_point():
+    runs = cam.background_runs(1920, 1080, 1.6)
+    assert runs[0][0] == 0 and runs[-1][1] == 1080
+    assert all(a[1] == b[0] and a[0] < a[1] for a, b in zip(runs[:-1], runs[1:]))
+    assert len(runs) <= 2 * (cam.BACKGROUND_LEVELS + 1)
+    colour = {v: c for v0, v1, c in runs for v in range(v0, v1)}
+    cy = int(cam.INTRINSICS[1, 2])
+    assert colour[cy - 1][2] > 200 and colour[cy - 1][2] > colour[cy - 1][0]  # sky (haze blue) above
+    assert colour[1079] == cam.TERRAIN and colour[0][0] < colour[cy - 1][0]  # deeper blue towards the zenith
+    img = np.asarray(cam._background(1920, 1080, 1.6))
+    assert all(np.array_equal(img[v0:v1], np.broadcast_to(c, (v1 - v0, 1920, 3))) for v0, v1, c in runs)
+
+
+def test_image_memory_reuse_restores_pillows_setting():
+    before = Image.core.get_blocks_max()
+    with cam.image_memory_reuse(before + 7):
+        assert Image.core.get_blocks_max() == before + 7
+        cam._background(64, 36, 1.6)
+    assert Image.core.get_blocks_max() == before
