@@ -7,8 +7,8 @@ splits selected (`--worlds` picks the runs); the renderer's CPU cost per image i
 pass (per-pixel background copied per image, per-polygon clipping, fresh image memory) and now, on the same
 frames, with the JPEG encode and its size; and the LiDAR ray caster against a naive per-ray Python caster
 (same geometry, same sweeps, noise off).
-Usage: python benchmarks/bench_synth.py [--logs 48] [--frames 40] [--workers 2] [--out DIR]
-       [--worlds none:off,front:off,none:on]
+Usage: python benchmarks/bench_synth.py [--logs 48] [--frames 40] [--workers 2 | 0 = serial, CPU time]
+       [--out DIR] [--worlds none:off,front:off,none:on]
 """
 from __future__ import annotations
 
@@ -166,7 +166,8 @@ def render_frame_before(scene, ego_pose, objects, t_s, names, cfg, background) -
 
 def camera_cost(n_frames: int = 20) -> dict[str, float]:
     """CPU ms per image of the renderer before this pass and now, and of the JPEG encode (and its size), over
-    the front cameras of n_frames frames of one log of the demo world, measured in turn in one process."""
+    the front cameras of n_frames frames of one log of the demo world, in one process: two passes of each,
+    in the order before, now, now, before."""
     from pipelines.scenes.images import encode_jpeg
     from pipelines.synth.camera import FRONT_CAMERAS, image_memory_reuse, render_frame, scene_geometry
     from pipelines.synth.world import frame_time_s
@@ -193,18 +194,25 @@ def camera_cost(n_frames: int = 20) -> dict[str, float]:
             del images
         return 1e3 * t_render / n, 1e3 * t_encode / n, size / n / 1e3
 
-    before = run(lambda p, o, t: render_frame_before(scene, p, o, t, FRONT_CAMERAS, wcfg.camera, background))
-    with image_memory_reuse(2 * len(FRONT_CAMERAS) + 1):
-        after = run(lambda p, o, t: render_frame(scene, p, o, t, FRONT_CAMERAS, wcfg.camera))
-    return {"n": n, "render_before_ms": before[0], "encode_before_ms": before[1], "render_ms": after[0],
-            "encode_ms": after[1], "jpeg_kb": after[2], "quality": wcfg.camera.jpeg_quality}
+    def before() -> tuple[float, float, float]:
+        return run(lambda p, o, t: render_frame_before(scene, p, o, t, FRONT_CAMERAS, wcfg.camera, background))
+
+    def after() -> tuple[float, float, float]:
+        with image_memory_reuse(2 * len(FRONT_CAMERAS) + 1):
+            return run(lambda p, o, t: render_frame(scene, p, o, t, FRONT_CAMERAS, wcfg.camera))
+
+    # before, after, after, before: a drift of the machine's load over the four passes cancels in the means
+    b1, a1, a2, b2 = before(), after(), after(), before()
+    b, a = np.mean([b1, b2], axis=0), np.mean([a1, a2], axis=0)
+    return {"n": 2 * n, "render_before_ms": b[0], "encode_before_ms": b[1], "render_ms": a[0],
+            "encode_ms": a[1], "jpeg_kb": a[2], "quality": wcfg.camera.jpeg_quality}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--logs", type=int, default=48)
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2, help="0: serially in this process (CPU time printed)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--worlds", default="none:off,front:off,none:on",
                     help="comma-separated cameras:nav-splits runs (cameras none|front|all, nav off|on), in order; "
@@ -216,21 +224,23 @@ def main() -> None:
     for k, (cameras, nav) in enumerate(runs):
         out = base / f"{k}_{cameras}_{nav}"
         cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav == "on")
-        t0 = time.perf_counter()
-        summary = generate_world(cfg, out, ExecutorConfig(workers=args.workers), overwrite=True)
-        wall = time.perf_counter() - t0
+        executor = ExecutorConfig(workers=args.workers) if args.workers else ExecutorConfig(kind="serial")
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary = generate_world(cfg, out, executor, overwrite=True)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         first = first or wall
         c = summary["counts"]
         size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
         nav_note = (f", {c.get('synth_navtrain_scenes', 0)} + {c.get('synth_navtest_scenes', 0)} nav scenes"
                     if nav == "on" else "")
+        how = f"{args.workers} workers" if args.workers else f"one process, {cpu:.1f} s CPU"
         print(f"synth cameras {cameras}, nav splits {nav}: {c['logs']} logs x {args.frames} frames, lidar on, "
-              f"{args.workers} workers: {wall:.1f} s ({wall / first:.2f}x the first), {c['images']} images"
+              f"{how}: {wall:.1f} s ({wall / first:.2f}x the first), {c['images']} images"
               f"{nav_note}, {size_mb:.0f} MB written", flush=True)
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)
     c = camera_cost()
-    print(f"camera image, CPU per 1920 x 1080 image ({c['n']} images of the demo world, one process): before "
+    print(f"camera image, CPU per 1920 x 1080 image ({c['n']} images of the demo world each, one process): before "
           f"render {c['render_before_ms']:.1f} ms + JPEG {c['encode_before_ms']:.1f} ms = "
           f"{c['render_before_ms'] + c['encode_before_ms']:.1f} ms; now render {c['render_ms']:.1f} ms + JPEG "
           f"{c['encode_ms']:.1f} ms = {c['render_ms'] + c['encode_ms']:.1f} ms "
