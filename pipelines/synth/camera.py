@@ -21,7 +21,8 @@ a polygon is drawn exactly by projecting its vertices -- after clipping it again
 q_z >= near_m (Sutherland-Hodgman against one plane) -- and filling the projected polygon (Pillow). The
 transforms, the culling (behind the camera, off screen, back faces), the near-plane clipping and the
 painter's order (ground layers bottom-up, then objects and signal heads far to near) are array operations
-over all polygons of a frame; only the fill calls run per drawn polygon. Units: metres, radians, pixels; the city's UTM frame.
+over all polygons of a frame; only the fill calls run per drawn polygon. Units: metres, radians, pixels;
+the city's UTM frame.
 """
 from __future__ import annotations
 
@@ -445,9 +446,7 @@ def clip_near_soup(q: np.ndarray, offsets: np.ndarray, near: float) -> tuple[np.
         (V', 3) clipped vertices and their (P + 1,) offsets; a polygon wholly behind the plane has 0 vertices,
         one wholly in front keeps its vertices bit for bit.
     """
-    counts = np.diff(offsets)
-    idx = np.arange(len(q))
-    nxt = idx + 1
+    nxt = np.arange(len(q)) + 1
     nxt[offsets[1:] - 1] = offsets[:-1]  # the last vertex of a polygon joins its first
     z, zn = q[:, 2], q[nxt, 2]
     inside = z >= near
@@ -458,7 +457,7 @@ def clip_near_soup(q: np.ndarray, offsets: np.ndarray, near: float) -> tuple[np.
     out[cut, 1] = q[cut] + t[:, None] * (q[nxt[cut]] - q[cut])
     keep = np.stack([inside, cut], axis=1)  # (V, 2): the vertex itself, then its crossing point
     per_vertex = keep.sum(axis=1)
-    new_counts = np.add.reduceat(per_vertex, offsets[:-1]) if len(counts) else np.zeros(0, np.int64)
+    new_counts = np.add.reduceat(per_vertex, offsets[:-1]) if len(offsets) > 1 else np.zeros(0, np.int64)
     return out[keep], np.concatenate([[0], np.cumsum(new_counts)]).astype(np.int64)
 
 
@@ -477,15 +476,16 @@ BACKGROUND_LEVELS = 16
 
 
 @lru_cache(maxsize=8)
-def background_runs(width: int, height: int, camera_height_m: float) -> tuple[tuple[int, int, tuple[int, int, int]], ...]:
+def background_runs(width: int, height: int, camera_height_m: float
+                    ) -> tuple[tuple[int, int, tuple[int, int, int]], ...]:
     """The sky (a gradient by elevation) and the terrain (hazy with distance) of a level camera, as row runs.
 
     The rig's cameras look horizontally, so the horizon is the row through the principal point and the
     background of a row is taken at the image's centre column: the elevation of row v (pixel centre v + 0.5)
     is atan(-(v + 0.5 - c_y) / f_y); above the horizon the sky blends from SKY_HORIZON to SKY_ZENITH over
     0.6 rad, below it the terrain blends into HAZE over a 1500 m slant range from a camera at
-    `camera_height_m`, both blends in BACKGROUND_LEVELS steps (bands of a few colour levels each: a few dozen
-    rectangle fills instead of a per-pixel image copied per frame). Returns:
+    `camera_height_m`, both blends in BACKGROUND_LEVELS steps (bands a few colour levels apart: a few dozen
+    row fills per image instead of a per-pixel image copied per frame). Returns:
         ((v0, v1, colour), ...): rows v0 <= v < v1 share an RGB colour; the runs tile 0..height in order.
     """
     fy, cy = INTRINSICS[1, 1], INTRINSICS[1, 2]
