@@ -8,7 +8,7 @@ pass (per-pixel background copied per image, per-polygon clipping, fresh image m
 frames, with the JPEG encode and its size; and the LiDAR ray caster against a naive per-ray Python caster
 (same geometry, same sweeps, noise off).
 Usage: python benchmarks/bench_synth.py [--logs 48] [--frames 40] [--workers 2 | 0 = serial, CPU time]
-       [--out DIR] [--worlds none:off,front:off,none:on]
+       [--out DIR] [--worlds none:off,front:off,front:off:all,none:on]
 """
 from __future__ import annotations
 
@@ -215,15 +215,17 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="0: serially in this process (CPU time printed)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--worlds", default="none:off,front:off,none:on",
-                    help="comma-separated cameras:nav-splits runs (cameras none|front|all, nav off|on), in order; "
-                         "ratios are to the first (repeat it last to see the machine's drift)")
+                    help="comma-separated cameras:nav-splits[:camera-frames] runs (cameras none|front|all, nav "
+                         "off|on, camera frames history (default)|all), in order; ratios are to the first (repeat "
+                         "it last to see the machine's drift)")
     args = ap.parse_args()
     base = args.out or Path(tempfile.mkdtemp(prefix="bench_synth_"))
-    runs = [tuple(w.split(":")) for w in args.worlds.split(",")]
+    runs = [(w.split(":") + ["history"])[:3] for w in args.worlds.split(",")]
     first = None
-    for k, (cameras, nav) in enumerate(runs):
-        out = base / f"{k}_{cameras}_{nav}"
-        cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav == "on")
+    for k, (cameras, nav, frames) in enumerate(runs):
+        out = base / f"{k}_{cameras}_{nav}_{frames}"
+        cfg = SynthConfig(logs=args.logs, frames_per_log=args.frames, cameras=cameras, nav_splits=nav == "on",
+                          camera_frames=frames)
         executor = ExecutorConfig(workers=args.workers) if args.workers else ExecutorConfig(kind="serial")
         t0, c0 = time.perf_counter(), time.process_time()
         summary = generate_world(cfg, out, executor, overwrite=True)
@@ -234,7 +236,7 @@ def main() -> None:
         nav_note = (f", {c.get('synth_navtrain_scenes', 0)} + {c.get('synth_navtest_scenes', 0)} nav scenes"
                     if nav == "on" else "")
         how = f"{args.workers} workers" if args.workers else f"one process, {cpu:.1f} s CPU"
-        print(f"synth cameras {cameras}, nav splits {nav}: {c['logs']} logs x {args.frames} frames, lidar on, "
+        print(f"synth cameras {cameras} ({frames} frames), nav splits {nav}: {c['logs']} logs x {args.frames} frames, lidar on, "
               f"{how}: {wall:.1f} s ({wall / first:.2f}x the first), {c['images']} images"
               f"{nav_note}, {size_mb:.0f} MB written", flush=True)
         if args.out is None:

@@ -27,6 +27,7 @@ def synth(
     seed: Optional[int] = typer.Option(None, "--seed", help="World seed [default 0]."),
     lidar: Optional[bool] = typer.Option(None, "--lidar/--no-lidar", help="Write LiDAR sweeps [default on]."),
     cameras: Optional[str] = typer.Option(None, "--cameras", help="Camera images to render: none, front (CAM_L0, CAM_F0, CAM_R0) or all (the 8) [default front]."),
+    camera_frames: Optional[str] = typer.Option(None, "--camera-frames", help="Frames that get images: history (every frame a scene reads sensors of: all but a log's last 10) or all [default history]."),
     nav_splits: Optional[bool] = typer.Option(None, "--nav-splits/--no-nav-splits", help="Also select synth_navtrain / synth_navtest as NAVSIM selected navtrain / navtest (v1 PDMS of every window) [default on]."),
     workers: int = typer.Option(0, "--workers", help="Worker processes (0 = one per core)."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [synth] table (or top level) sets SynthConfig."),
@@ -42,7 +43,7 @@ def synth(
         toml = toml["synth"]
     cfg = layer_config(SynthConfig, toml, {"logs": logs, "frames_per_log": frames_per_log, "maps": maps,
                                             "seed": seed, "lidar": lidar, "cameras": cameras,
-                                            "nav_splits": nav_splits})
+                                            "camera_frames": camera_frames, "nav_splits": nav_splits})
     summary = generate_world(cfg, out_root, ExecutorConfig(workers=workers), RichProgress("logs"), overwrite=overwrite,
                              resume=not overwrite)
     c = summary["counts"]

@@ -72,6 +72,9 @@ _PROGRESS_CONFIG = "config.json"
 _MAPS_DONE = "maps.done.json"
 
 
+CAMERA_FRAMES = ("history", "all")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """The synthetic world: sizes, seed and the world's parameters.
@@ -81,7 +84,10 @@ class SynthConfig:
     seed: the world seed; lidar: write LiDAR sweeps; cameras: which camera images to render (none,
     front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test; nav_splits: also
     select synth_navtrain / synth_navtest the way NAVSIM selected navtrain / navtest (v1 PDMS of every
-    window, about 0.1 s per window).
+    window, about 0.1 s per window); camera_frames: "history" renders the images of the frames that are a
+    history frame of some scene window (4 history + 10 future frames: all but a log's last 10, which are only
+    ever future frames and which NAVSIM never reads sensors of; like NAVSIM's navtrain sensor download, which
+    holds only the frames navtrain needs), "all" of every frame. Every frame lists its `cams` either way.
     """
 
     logs: int = 20
@@ -92,6 +98,7 @@ class SynthConfig:
     cameras: str = "front"
     test_fraction: float = 0.2
     nav_splits: bool = True
+    camera_frames: str = "history"
     network: NetworkConfig = field(default_factory=NetworkConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -106,6 +113,15 @@ class SynthConfig:
         if not 0.0 <= self.test_fraction < 1.0:
             raise ConfigError(f"test_fraction = {self.test_fraction}", expected="in [0, 1)")
         camera_names(self.cameras)
+        if self.camera_frames not in CAMERA_FRAMES:
+            raise ConfigError(f"camera_frames = {self.camera_frames!r}", expected=f"one of {CAMERA_FRAMES}",
+                              fix='"history" (the frames a scene reads sensors of) or "all"')
+
+    def camera_frame_count(self) -> int:
+        """How many of a log's first frames get images (the rest are only ever future frames)."""
+        if self.camera_frames == "all":
+            return self.frames_per_log
+        return max(0, self.frames_per_log - WINDOWS.num_future_frames)
 
     def world_config(self) -> WorldConfig:
         return dataclasses.replace(self.world, frames_per_log=self.frames_per_log, lidar=self.lidar,
@@ -155,7 +171,7 @@ def generate_log(task: LogTask) -> dict[str, Any]:
             n_points += int(pts.shape[1])
     # a frame's images and the next frame's are alive at once while the generator renders the next
     with image_memory_reuse(2 * len(wcfg.cameras) + 1):
-        for path, image in camera_images(net, sim, frames, wcfg):
+        for path, image in camera_images(net, sim, frames[:cfg.camera_frame_count()], wcfg):
             write_jpeg(sensor_root / path, image, wcfg.camera.jpeg_quality, fsync=False)
             n_images += 1
     write_log(root / "navsim_logs" / DATA_SPLIT / f"{name}.pkl", Log(name=name, frames=tuple(frames)))

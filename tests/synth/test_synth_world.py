@@ -71,7 +71,8 @@ def test_layout_and_splits(world):
 def test_frames_have_every_key(world):
     log = read_log(list_logs(world / "navsim_logs" / "synth")[0])
     assert np.all(np.diff(log.timestamps_us) == 500_000)
-    for f in log.frames:
+    rendered = TINY.frames_per_log - 10  # camera_frames = "history": the last 10 frames are only future frames
+    for i, f in enumerate(log.frames):
         assert len(f.token) == 16 and int(f.token, 16) >= 0
         assert set(f.cameras) == set(CAMERA_NAMES)
         assert all(c.data_path.endswith(".jpg") and c.intrinsics.shape == (3, 3) for c in f.cameras.values())
@@ -80,11 +81,28 @@ def test_frames_have_every_key(world):
         assert set(f.annotations.names) <= set(KNOWN_NAMES)
         assert (world / "sensor_blobs" / "synth" / f.lidar_path).is_file()
         for name, c in f.cameras.items():  # default --cameras front: CAM_L0, CAM_F0, CAM_R0 are rendered
-            assert (world / "sensor_blobs" / "synth" / c.data_path).is_file() == (name in FRONT_CAMERAS)
+            assert (world / "sensor_blobs" / "synth" / c.data_path).is_file() == (name in FRONT_CAMERAS and i < rendered)
             assert c.data_path == f"{log.name}/{name}/{f.token}.jpg" and not c.distortion.any()
     with Image.open(world / "sensor_blobs" / "synth" / log.frames[0].cameras["CAM_F0"].data_path) as im:
         image = np.asarray(im)  # as NAVSIM reads camera images
     assert image.shape == (1080, 1920, 3) and image.dtype == np.uint8
+
+
+def test_camera_frames_all_renders_every_frame_and_history_every_scenes_sensors(world, tmp_path):
+    every = dataclasses.replace(TINY, logs=1, lidar=False, nav_splits=False, camera_frames="all")
+    generate_world(every, tmp_path / "all", ExecutorConfig(kind="serial"))
+    log = read_log(list_logs(tmp_path / "all" / "navsim_logs" / "synth")[0])
+    assert all((tmp_path / "all" / "sensor_blobs" / "synth" / f.cameras[c].data_path).is_file()
+               for f in log.frames for c in FRONT_CAMERAS)
+    # the default ("history"): every scene window's history frames have their images
+    split = resolve_split("synth_train", world)
+    for p in list_logs(split.log_dir, split.scene_filter.log_names):
+        lg = read_log(p)
+        for w in scene_windows(lg, split.scene_filter):
+            for f in lg.frames[w.start:w.start + 4]:
+                assert (world / "sensor_blobs" / "synth" / f.cameras["CAM_F0"].data_path).is_file()
+    with pytest.raises(ConfigError, match="camera_frames"):
+        dataclasses.replace(TINY, camera_frames="future")
 
 
 def test_determinism_independent_of_workers(world, tmp_path):
