@@ -37,6 +37,7 @@ from pipelines.planner.losses import wta_l1  # noqa: E402
 from pipelines.planner.model import trajectory_distance  # noqa: E402
 from pipelines.planner.planner import Planner  # noqa: E402
 from pipelines.planner.refiner import Refiner  # noqa: E402
+from pipelines.train.validation import ade  # noqa: E402
 
 
 def frozen_features(planner: Planner, store: str, batch: int = 32) -> dict[str, torch.Tensor]:
@@ -57,11 +58,6 @@ def frozen_features(planner: Planner, store: str, batch: int = 32) -> dict[str, 
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
-def ade(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Mean L2 over the waypoints of the x, y columns: (..., n, 3) -> (...)."""
-    return (a[..., :2] - b[..., :2]).norm(dim=-1).mean(-1)
-
-
 def nearest(vocab: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """(K, n, 3), (B, n, 3) -> (B,) index of the expert-nearest anchor (the WTA metric)."""
     return trajectory_distance(vocab[None], gt[:, None]).argmin(1)
@@ -77,7 +73,7 @@ def ridge_ade(x_tr: np.ndarray, x_te: np.ndarray, tr: dict, te: dict, vocab: tor
     a_te = np.c_[(x_te - mu) / sd, np.ones(len(x_te))]
     w = np.linalg.solve(a_tr.T @ a_tr + lam * np.eye(a_tr.shape[1]), a_tr.T @ r)
     pred = torch.from_numpy(v[k_te] + (a_te @ w).reshape(-1, *v.shape[1:]))
-    return float(ade(pred, te["gt"].double()).mean())
+    return float(ade(pred[:, None], te["gt"].double()).mean())
 
 
 def train_refiner(planner: Planner, tr: dict, te: dict, source: str, steps: int, batch: int, lr: float,
@@ -107,7 +103,7 @@ def train_refiner(planner: Planner, tr: dict, te: dict, source: str, steps: int,
             for s in range(0, len(te["gt"]), 32):
                 sl = slice(s, s + 32)
                 stages = ref(vocab, te["dense"][sl], te["agent_q"][sl], ego(te, sl))
-                out.append(ade(stages[-1], te["gt"][sl][:, None]).min(1).values)
+                out.append(ade(stages[-1], te["gt"][sl]).min(1).values)
         ref.train()
         return float(torch.cat(out).mean())
 
@@ -152,8 +148,8 @@ def main() -> None:
     k_tr, k_te = nearest(vocab, tr["gt"]), nearest(vocab, te["gt"])
     anchors_tr, anchors_te = vocab[k_tr].flatten(1).numpy(), vocab[k_te].flatten(1).numpy()
     result: dict = {"checkpoint": a.checkpoint, "train_scenes": len(tr["gt"]), "test_scenes": len(te["gt"]),
-                    "vocab_min_ade": float(ade(vocab[None], te["gt"][:, None]).min(1).values.mean()),
-                    "nearest_anchor_ade": float(ade(vocab[k_te], te["gt"]).mean())}
+                    "vocab_min_ade": float(ade(vocab[None], te["gt"]).min(1).values.mean()),
+                    "nearest_anchor_ade": float(ade(vocab[k_te][:, None], te["gt"]).mean())}
     result["ridge_ade"] = {
         "anchor": ridge_ade(anchors_tr, anchors_te, tr, te, vocab, a.ridge),
         "status+anchor": ridge_ade(np.c_[tr["status"].numpy(), anchors_tr], np.c_[te["status"].numpy(), anchors_te],
