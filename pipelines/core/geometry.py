@@ -135,3 +135,18 @@ def heading_from_xy(xy: np.ndarray) -> np.ndarray:
     last = np.maximum.accumulate(idx, axis=-1)                                         # last moving pose <= j
     filled = np.take_along_axis(raw, np.maximum(last, 0), axis=-1)
     return np.where(last >= 0, filled, 0.0)
+
+
+def constant_velocity_poses(velocity: np.ndarray, num_poses: int = 8, interval_s: float = 0.5) -> np.ndarray:
+    """NAVSIM's ConstantVelocityAgent: poses ((i + 1) dt |v|, 0, 0), i < n, straight ahead in the ego frame.
+
+    Args:
+        velocity: (B, 2) ego velocity (vx, vy) at t0, ego frame.
+    Returns:
+        (B, n, 3) poses.
+    """
+    velocity = np.asarray(velocity, dtype=np.float64)
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])                                              # (B,)
+    poses = np.zeros((len(speed), num_poses, 3))
+    poses[..., 0] = speed[:, None] * ((np.arange(num_poses) + 1) * interval_s)[None]
+    return poses

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from pipelines.core.errors import ConfigError, DataFormatError, ManifestMismatchError, MissingDataError
-from pipelines.core.geometry import global_to_local
+from pipelines.core.geometry import constant_velocity_poses, global_to_local
 from pipelines.features.batch import PlannerInputs
 from pipelines.pdm.context import ScoringContext, StateIndex
 from pipelines.planner.output import SOURCE_OTHER, SOURCE_VOCAB, PlanOutput
@@ -107,21 +107,6 @@ def _contexts(batch: SceneBatch, agent: str) -> tuple[ScoringContext, ...]:
         raise ConfigError(f"agent {agent} needs the metric cache of the split",
                           fix="run eval with scoring (not --plan-only) or choose a planner checkpoint")
     return batch.contexts
-
-
-def constant_velocity_poses(velocity: np.ndarray, num_poses: int = NUM_POSES, interval_s: float = INTERVAL_S
-                            ) -> np.ndarray:
-    """NAVSIM's ConstantVelocityAgent: ((i + 1) dt |v|, 0, 0) for i < n.
-
-    Args:
-        velocity: (B, 2) ego velocity (vx, vy) at t0, ego frame.
-    Returns:
-        (B, n, 3) poses.
-    """
-    speed = np.hypot(velocity[:, 0], velocity[:, 1])                                              # (B,)
-    poses = np.zeros((len(speed), num_poses, 3))
-    poses[..., 0] = speed[:, None] * ((np.arange(num_poses) + 1) * interval_s)[None]
-    return poses
 
 
 class ConstantVelocityAgent:

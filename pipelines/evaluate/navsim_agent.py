@@ -22,9 +22,10 @@ from navsim.common.dataclasses import AgentInput, SensorConfig, Trajectory
 from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
 from pipelines.core.errors import ConfigError, ManifestMismatchError
+from pipelines.core.geometry import constant_velocity_poses
 from pipelines.features.navsim_inputs import planner_inputs_from_agent_input, status_from_ego_status
 
-from .agents import PlannerAgent, SceneBatch, constant_velocity_poses
+from .agents import PlannerAgent, SceneBatch
 from .sources import load_planner, resolve_device
 
 #: agents a NAVSIM user can run through this adapter (the privileged ones read our metric cache)

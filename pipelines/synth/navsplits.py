@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from pipelines.core.atomic import atomic_path
 from pipelines.core.errors import CddriveError
+from pipelines.core.geometry import constant_velocity_poses
 from pipelines.scenes.filters import SceneFilter, scene_windows
 
 #: NAVSIM's thresholds (v1 PDMS): constant velocity must fail, the human must pass
@@ -38,13 +39,6 @@ def keep_window(cv_pdms: float, human_pdms: float) -> bool:
     """NAVSIM's selection rule for one window: constant velocity fails (PDMS < 0.8) and the logged trajectory
     passes (PDMS >= 0.8); a window with a NaN score (not scored) is not kept."""
     return bool(cv_pdms < CV_PDMS_BELOW and human_pdms >= HUMAN_PDMS_AT_LEAST)
-
-
-def constant_velocity_poses(ego_velocity: np.ndarray, num_poses: int = 8, interval_s: float = 0.5) -> np.ndarray:
-    """NAVSIM's ConstantVelocityAgent: (n, 3) poses (k * dt * |v|, 0, 0), k = 1..n, in the ego frame."""
-    speed = float(np.hypot(ego_velocity[0], ego_velocity[1]))
-    k = np.arange(1, num_poses + 1, dtype=np.float64)
-    return np.stack([k * interval_s * speed, np.zeros(num_poses), np.zeros(num_poses)], axis=1)
 
 
 @dataclass(frozen=True)
@@ -74,7 +68,7 @@ def score_log(task: NavFilterTask) -> list[dict[str, Any]]:
             rows.append({"token": w.token, "log_name": log.name, "cv_pdms": float("nan"),
                          "human_pdms": float("nan"), "kept": False})
             continue
-        poses = np.stack([constant_velocity_poses(np.asarray(w.current_frame.ego_dynamic_state)[:2]),
+        poses = np.stack([constant_velocity_poses(np.asarray(w.current_frame.ego_dynamic_state)[None, :2])[0],
                           w.future_trajectory(8)])
         score = score_trajectories(ctx, poses, 0.5, cfg).score
         cv, human = float(score[0]), float(score[1])

@@ -70,8 +70,6 @@ SITUATIONS_PARQUET = "scene_situations.parquet"
 PROGRESS_DIR = ".synth_progress"
 _PROGRESS_CONFIG = "config.json"
 _MAPS_DONE = "maps.done.json"
-
-
 CAMERA_FRAMES = ("history", "all")
 
 

@@ -13,7 +13,7 @@ from PIL import Image
 
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
-from pipelines.core.geometry import local_to_global
+from pipelines.core.geometry import constant_velocity_poses, local_to_global
 from pipelines.core.manifest import read_manifest
 from pipelines.scenes.filters import resolve_split, scene_windows
 from pipelines.scenes.logs import list_logs, read_log
@@ -23,7 +23,7 @@ from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
 from pipelines.synth.mapwrite import drivable_union, network_layers
-from pipelines.synth.navsplits import SCORES_NAME, constant_velocity_poses, keep_window
+from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
@@ -99,7 +99,7 @@ def test_camera_frames_all_renders_every_frame_and_history_every_scenes_sensors(
     for p in list_logs(split.log_dir, split.scene_filter.log_names):
         lg = read_log(p)
         for w in scene_windows(lg, split.scene_filter):
-            for f in lg.frames[w.start:w.start + 4]:
+            for f in lg.frames[w.start:w.start + w.num_history_frames]:
                 assert (world / "sensor_blobs" / "synth" / f.cameras["CAM_F0"].data_path).is_file()
     with pytest.raises(ConfigError, match="camera_frames"):
         dataclasses.replace(TINY, camera_frames="future")
@@ -383,7 +383,7 @@ def test_nav_rule_boundaries():
 
 
 def test_constant_velocity_agent_poses():
-    poses = constant_velocity_poses(np.array([3.0, 4.0]))
+    poses = constant_velocity_poses(np.array([[3.0, 4.0]]))[0]
     assert poses.shape == (8, 3) and np.allclose(poses[:, 0], 2.5 * np.arange(1, 9)) and not poses[:, 1:].any()
 
 
