@@ -377,6 +377,13 @@ def _route_roadblocks(net: RoadNetwork, lane_trace: list[int], ego: Ego) -> list
     return route
 
 
+#: pedestrians at a mid-block crosswalk step out only if every approaching vehicle is at least this many
+#: seconds (at its speed) and PEDESTRIAN_GAP_MIN_M short of it: the accepted gap of crossing studies
+#: (4-5 s); a shorter one has people step out in front of a car too fast to stop comfortably
+PEDESTRIAN_GAP_S = 4.0
+PEDESTRIAN_GAP_MIN_M = 25.0
+CROSSWALK_LOOKBACK_M = 70.0
+
 #: other vehicles wait this far short of a lit junction's connectors (a stop line set back from the
 #: corner): a car turning right out of the crossing road passes just in front of the waiting queue, and
 #: NAVSIM's TTC projects it 0.9 s ahead along its heading, which points at the queue mid-turn
@@ -442,16 +449,38 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
     a.vx, a.vy = a.v * math.cos(a.yaw), a.v * math.sin(a.yaw)
 
 
+def crosswalk_approaches(net: RoadNetwork, cw_fid: int) -> list[tuple[int, float]]:
+    """The lanes from which vehicles approach crosswalk `cw_fid`: [(lane fid, base m)], a vehicle at s on
+    that lane being base - s short of the crosswalk's near edge. The crossed lanes themselves and, back along
+    their predecessors, every lane that starts less than CROSSWALK_LOOKBACK_M short of the crosswalk (a
+    crosswalk sits 20-40 m into its road, so a car coming at speed is still on the lane before it)."""
+    cache = net.__dict__.setdefault("_crosswalk_approaches", {})
+    if cw_fid not in cache:
+        out: list[tuple[int, float]] = []
+        for f in net.crosswalks[cw_fid].lane_fids:
+            c0 = next(c[0] for c in net.lanes[f].crosswalks if c[2] == cw_fid)
+            todo, seen = [(f, c0)], {f}
+            while todo:
+                fid, base = todo.pop()
+                out.append((fid, base))
+                if base < CROSSWALK_LOOKBACK_M:
+                    for p in net.lanes[fid].predecessors:
+                        if p not in seen:
+                            seen.add(p)
+                            todo.append((p, base + net.lanes[p].length))
+        cache[cw_fid] = out
+    return cache[cw_fid]
+
+
 def _step_pedestrian(net, a: Agent, t, dt, occ) -> None:
     if a.crosswalk is not None:
         if not a.active:
             if t < a.start_t:
                 return
-            cw = net.crosswalks[a.crosswalk]
-            for f in cw.lane_fids:  # wait at the kerb while a vehicle is close to the crosswalk
-                c0 = next(c[0] for c in net.lanes[f].crosswalks if c[2] == cw.fid)
-                for so, vo, lo, io in occ.by_lane.get(f, ()):
-                    if -2.0 < c0 - so < max(25.0, 2.5 * vo):
+            # wait at the kerb while a vehicle would reach the crosswalk within the accepted gap
+            for fid, base in crosswalk_approaches(net, a.crosswalk):
+                for so, vo, lo, io in occ.by_lane.get(fid, ()):
+                    if -2.0 < base - so < max(PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S * vo):
                         return
             a.active = True
         a.walk_s += a.v0 * dt

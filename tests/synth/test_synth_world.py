@@ -26,8 +26,9 @@ from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
-from pipelines.synth.world import WorldConfig, driving_commands, simulate_log
+from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, Occupancy, place_on_walk
+from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
+                                   _step_pedestrian, crosswalk_approaches, driving_commands, simulate_log)
 
 SMALL_NET = NetworkConfig(grid_nodes_x=3, grid_nodes_y=3)
 TINY = SynthConfig(logs=3, frames_per_log=16, maps=2, seed=3, network=SMALL_NET)
@@ -445,3 +446,43 @@ def test_behaviour_mix_covers_every_situation(city_sims):
     assert all(shares[s] > 0 for s in SITUATIONS if s != "yield_pedestrian"), shares
     assert any(w == "crosswalk" or w.startswith("lead_pedestrian") for _, sim in results for w in sim.reasons)
     assert all(labels == {"cruise"} or "cruise" not in labels for labels in per_scene)
+
+
+def test_pedestrians_step_out_only_into_long_gaps():
+    """People at a crosswalk's kerb wait while a vehicle would reach the crosswalk within
+    PEDESTRIAN_GAP_S (at least PEDESTRIAN_GAP_MIN_M), also when it is still on a lane before the crossed one."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    cw = next(c for c in net.crosswalks.values())
+    approaches = crosswalk_approaches(net, cw.fid)
+    for f in cw.lane_fids:  # the crossed lanes, at the crosswalk's near edge
+        c0 = next(c[0] for c in net.lanes[f].crosswalks if c[2] == cw.fid)
+        assert (f, c0) in approaches
+    before = [(fid, base) for fid, base in approaches if fid not in cw.lane_fids]
+    assert before and all(base - net.lanes[fid].length < CROSSWALK_LOOKBACK_M for fid, base in before)
+    f = cw.lane_fids[0]
+
+    def steps_out(v: float, d: float) -> bool:
+        """Does a waiting pedestrian start with one vehicle d m short of the crosswalk at v m/s on f's side?"""
+        fid, base = next((fid, base) for fid, base in approaches if 0.0 <= base - d <= net.lanes[fid].length
+                         and (fid == f or fid in _upstream(net, f)))
+        occ = Occupancy()
+        occ.add(fid, base - d, v, 4.6, 7)
+        ped = Agent(1, "pedestrian", np.array([0.7, 0.7, 1.7]), walk=np.stack([cw.a, cw.b]),
+                    walk_len=float(np.linalg.norm(cw.b - cw.a)), start_t=0.0, crosswalk=cw.fid, v0=1.3, active=False)
+        place_on_walk(ped)
+        _step_pedestrian(net, ped, 0.0, 0.2, occ)
+        return ped.active
+
+    gap_12 = PEDESTRIAN_GAP_S * 12.0
+    assert not steps_out(12.0, gap_12 - 2.0) and steps_out(12.0, gap_12 + 2.0)
+    assert not steps_out(2.0, PEDESTRIAN_GAP_MIN_M - 2.0) and steps_out(2.0, PEDESTRIAN_GAP_MIN_M + 2.0)
+    assert steps_out(12.0, -3.0)  # a vehicle past the crosswalk does not hold anyone back
+
+
+def _upstream(net, fid: int, depth: int = 3) -> set[int]:
+    """Lanes up to `depth` predecessors back from lane `fid`."""
+    out, todo = set(), [fid]
+    for _ in range(depth):
+        todo = [p for t in todo for p in net.lanes[t].predecessors if p not in out]
+        out.update(todo)
+    return out
