@@ -2,9 +2,10 @@
 
 What it computes: paths made of consecutive lanes and connectors, the Intelligent Driver Model
 (Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
-occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks when no vehicle is
-close, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane, and
-permissive left turns that yield to oncoming traffic (`must_yield`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
+occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks into a gap in the
+traffic, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane,
+permissive left turns that yield to oncoming traffic (`must_yield`), and roads' corners rounded right of
+the centre line (`corner_inset`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
 city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
 """
 from __future__ import annotations
