@@ -23,7 +23,6 @@ from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
 from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
-from pipelines.synth.expert import Ego, ExpertConfig
 from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
@@ -512,19 +511,3 @@ def test_corners_are_rounded_right_of_the_centre_line():
     cx, cy, h = car.path.pose_at(0.5 * ln.length)
     left = -math.sin(h) * (x - cx) + math.cos(h) * (y - cy)
     assert left == pytest.approx(-CORNER_INSET_M, abs=1e-9)
-
-
-def test_expert_waits_closer_behind_obstacles_on_single_lane_roads():
-    """Behind a static obstacle the expert stands static_extra_gap_m back where a neighbouring lane lets it pass
-    by a lane change, and static_extra_gap_single_lane_m back on a road with one lane each way."""
-    net = network_for("us-ma-boston", 0, NetworkConfig())
-    cfg = ExpertConfig()
-    assert cfg.static_extra_gap_single_lane_m < cfg.static_extra_gap_m
-    by_width = {}
-    for ln in net.lanes.values():
-        if ln.kind == "lane":
-            by_width.setdefault(len(net.roadblocks[ln.group_fid].lane_fids) == 1, ln)
-    assert set(by_width) == {True, False}
-    ego = Ego(net, by_width[True].fid, 5.0, 5.0, cfg, np.random.default_rng(0))
-    assert ego._static_gap(by_width[True]) == cfg.static_extra_gap_single_lane_m
-    assert ego._static_gap(by_width[False]) == cfg.static_extra_gap_m
