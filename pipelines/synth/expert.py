@@ -67,10 +67,6 @@ class ExpertConfig:
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     #: static obstacles: extra standing gap, so that there is room to steer around them (about 9 m in all)
     static_extra_gap_m: float = 6.0
-    #: ... but on a road with one lane each way (a pass goes out into the oncoming lane, often after a wait for a
-    #: gap) the ego waits closer: NAVSIM's EP compares its progress with PDM-Closed's, which creeps up to 1 m
-    #: from the obstacle, and counts a wait as progress 1.0 only while that is under 5 m
-    static_extra_gap_single_lane_m: float = 2.5
     soft_stop_s: float = 0.8
     #: a pass's shift out is complete when the rear axle is this far short of the obstacle's rear (the front
     #: bumper about 1 m short of it): NAVSIM's TTC projects the ego 0.9 s ahead along its heading, and a
@@ -212,12 +208,6 @@ class Ego:
                 return -cfg.right_turn_inset_m * float(1.0 - smoothstep5(np.array(s_in / cfg.turn_inset_exit_m)))
         return 0.0
 
-    def _static_gap(self, lane) -> float:
-        """Extra standing gap (m) behind a static obstacle on `lane` (see ExpertConfig)."""
-        if lane.group_fid in self.net.roadblocks and len(self.net.roadblocks[lane.group_fid].lane_fids) == 1:
-            return self.cfg.static_extra_gap_single_lane_m
-        return self.cfg.static_extra_gap_m
-
     def ramps_active(self) -> bool:
         return bool(self.ramps) and any(self.s < s1 + 1.0 for _, s1, _ in self.ramps)
 
@@ -299,7 +289,7 @@ class Ego:
         # --- longitudinal
         v0 = float(p.speed[min(int(np.searchsorted(p.s, self.s)), len(p.s) - 1)])
         # static obstacles: stop well back, so that there is room to steer around them
-        acc = float(idm_accel(self.v, v0, gap - (self._static_gap(lane) if lead_static else 0.0), v_lead, cfg.idm))
+        acc = float(idm_accel(self.v, v0, gap - (cfg.static_extra_gap_m if lead_static else 0.0), v_lead, cfg.idm))
         lead_name = str(objs["name"][lead_i]) if lead_i >= 0 else ""
         # the leader along the lane graph: vehicles ahead on the planned lanes and on connectors merging
         # into the same lane (aligned at the merge point), which the corridor sees late or not at all
