@@ -185,8 +185,9 @@ def corner_inset(lane, s_in: float, inset_m: float) -> tuple[float, float]:
     sin^2(pi s_in / length) on an unlit turn connector (zero with zero slope at both of its ends), else 0."""
     if lane.kind != "connector" or lane.lit or lane.turn == "straight" or inset_m == 0.0:
         return 0.0, 0.0
-    u = min(max(s_in / max(lane.length, 1e-6), 0.0), 1.0)
-    return -inset_m * math.sin(math.pi * u) ** 2, -inset_m * math.pi / max(lane.length, 1e-6) * math.sin(2 * math.pi * u)
+    length = max(lane.length, 1e-6)
+    u = min(max(s_in / length, 0.0), 1.0)
+    return -inset_m * math.sin(math.pi * u) ** 2, -inset_m * math.pi / length * math.sin(2.0 * math.pi * u)
 
 
 def random_lane_walk(net: RoadNetwork, start_fid: int, length_m: float, rng: np.random.Generator,
