@@ -239,8 +239,9 @@ class Agent:
     wander: tuple[float, ...] | None = None  # path followers: smooth lateral wander (`draw_wander`)
 
     def path_pose(self, s: float) -> tuple[float, float, float]:
-        """(x, y, yaw) at path arc length s, shifted by `lateral_m` plus the wander to the left of the lane
-        centre; the yaw follows the shifted path (heading + atan of the wander's slope)."""
+        """(x, y, yaw) at path arc length s, shifted by `lateral_m` plus the wander plus the corner inset
+        (`corner_inset`) to the left of the lane centre; the yaw follows the shifted path (heading + atan of
+        each shift's slope)."""
         x, y, h = self.path.pose_at(s)
         d = self.lateral_m
         h_out = h
