@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .roads import RoadNetwork
-from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, IDMParams, LanePath, Occupancy,
-                      corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader, must_yield,
-                      time_to_cover, wander_at)
+from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
+                      Occupancy,
+                      corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
+                      left_turn_clear_s, must_yield, time_to_cover, wander_at)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,9 @@ class ExpertConfig:
     #: a permissive left turn waits for a gap of this long in the oncoming traffic (NAVSIM's TTC fails a
     #: turn that oncoming cars pass close in front of)
     left_turn_gap_s: float = 7.0
+    #: a left turner from the other side that has started across the ego's connector is let clear it: the
+    #: ego reaches the stop line no sooner than this long after it has (`traffic.left_turn_clear_s`)
+    left_turn_after_s: float = LEFT_TURN_AFTER_S
     #: smooth lateral wander about the reference (sum of two sinusoids in distance travelled): drivers do
     #: not ride the centreline to the millimetre; amplitudes (m) and wavelengths (m) are drawn per log
     wander_amplitude_m: tuple[float, float] = (0.06, 0.12)
@@ -409,6 +413,11 @@ class Ego:
                 continue
             cross = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase})
             yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1, cfg.left_turn_gap_s)
+            # a left turner from the other side that has started across the ego's connector goes first
+            if ln.turn != "left" and not yield_left:
+                t_left = left_turn_clear_s(net, ln.fid, occ, -1)
+                t_in = (stop - front) / max(self.v, 1.0)  # when the ego reaches the line at its speed
+                yield_left = t_left > 0.0 and t_left + cfg.left_turn_after_s > t_in
             busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s

@@ -280,6 +280,7 @@ class Occupancy:
     def __init__(self) -> None:
         self.by_lane: dict[int, list[tuple[float, float, float, int]]] = {}
         self.next_turn: dict[int, str] = {}   # agent id -> turn of the next connector (agents on lanes)
+        self.left_committed: set[int] = set()  # ids on lanes committed to the permissive left turn next
 
     def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:
         self.by_lane.setdefault(fid, []).append((s, v, length, ident))
@@ -358,6 +359,51 @@ def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int,
             if dist < 4.0 + vo * gap_s and (vo > 0.5 or dist < 10.0):
                 return True
     return False
+
+
+#: a permissive left turn and a connector it yields to conflict where their centre lines come this close
+LEFT_CONFLICT_M = 3.0
+#: traffic that a started left turn crosses reaches its stop line no sooner than this long after the
+#: turner has cleared the conflict (`left_turn_clear_s`)
+LEFT_TURN_AFTER_S = 1.5
+
+
+def crossing_lefts(net: RoadNetwork, connector_fid: int) -> tuple[tuple[int, float], ...]:
+    """The permissive left turns that cross (or merge into) connector `connector_fid`, the opposite
+    approach's turns that yield to it: ((left connector fid, arc length along it past which its occupant
+    is clear of `connector_fid`), ...). A left turner that has entered its connector has committed; the
+    traffic it yielded to then waits for it (cached per network)."""
+    cache = net.__dict__.setdefault("_crossing_lefts", {})
+    if connector_fid not in cache:
+        ln = net.lanes[connector_fid]
+        out = []
+        for lf, left in net.lanes.items():
+            if left.turn != "left" or connector_fid not in left.yield_to:
+                continue
+            d = np.linalg.norm(left.xy[:, None, :] - ln.xy[None, :, :], axis=-1).min(axis=1)  # (points of left,)
+            near = np.nonzero(d < LEFT_CONFLICT_M)[0]
+            if len(near):
+                out.append((lf, float(left.s[near[-1]])))
+        cache[connector_fid] = tuple(out)
+    return cache[connector_fid]
+
+
+def left_turn_clear_s(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int) -> float:
+    """Seconds until every vehicle making a permissive left turn across connector `connector_fid`
+    (`crossing_lefts`) that has started it is clear of it (its rear past the conflict's end), at its
+    current speed but at least 2 m/s; 0 if there is none. Started: on the left connector, or on the lane
+    before it and committed to it (`Occupancy.left_committed`: a left turn is committed to at its stop line)."""
+    t = 0.0
+    for lf, s_end in crossing_lefts(net, connector_fid):
+        for so, vo, lo, io in occ.by_lane.get(lf, ()):
+            if io != ident and so - 0.5 * lo < s_end:
+                t = max(t, (s_end - so + 0.5 * lo) / max(vo, 2.0))
+        for pf in net.lanes[lf].predecessors:
+            length = net.lanes[pf].length
+            for so, vo, lo, io in occ.by_lane.get(pf, ()):
+                if io != ident and io in occ.left_committed:
+                    t = max(t, (length - so + s_end + 0.5 * lo) / max(vo, 2.0))
+    return t
 
 
 def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,

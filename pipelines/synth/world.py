@@ -28,7 +28,7 @@ from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
                       Occupancy, crosswalk_blocked, crosswalk_people, draw_wander, exit_blocked, idm_scalar, lane_leader,
-                      must_yield, place_on_walk, random_lane_walk, time_to_cover)
+                      LEFT_TURN_AFTER_S, left_turn_clear_s, must_yield, place_on_walk, random_lane_walk, time_to_cover)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -309,7 +309,10 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
                 ln = net.lanes[fid]
                 k = a.path.lane_at(a.s)[0]
                 if ln.kind == "lane" and k + 1 < len(a.path.fids):
-                    occ.next_turn[a.ident] = net.lanes[a.path.fids[k + 1]].turn
+                    nxt = net.lanes[a.path.fids[k + 1]]
+                    occ.next_turn[a.ident] = nxt.turn
+                    if nxt.turn == "left" and nxt.fid in a.committed:
+                        occ.left_committed.add(a.ident)
                 if ln.kind == "connector" and ln.lit:
                     junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
         _, efid, es_in = ego.path.lane_at(ego.s)
@@ -320,7 +323,10 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             occ.add(onc.fid, onc.length - es_in - 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
         ek = ego.path.lane_at(ego.s)[0]
         if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
-            occ.next_turn[-1] = net.lanes[ego.path.fids[ek + 1]].turn
+            enxt = net.lanes[ego.path.fids[ek + 1]]
+            occ.next_turn[-1] = enxt.turn
+            if enxt.turn == "left" and enxt.fid in ego.committed:
+                occ.left_committed.add(-1)
         if eln.kind == "connector" and eln.lit:
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
         crosswalk_busy = crosswalk_people(net, agents)
@@ -390,6 +396,13 @@ CROSSWALK_LOOKBACK_M = 70.0
 LIT_STOP_SETBACK_M = 4.0
 
 
+def _left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, a: Agent, to_line_m: float) -> bool:
+    """A left turner across connector `connector_fid` has started (`traffic.left_turn_clear_s`) and is not
+    clear of it LEFT_TURN_AFTER_S before agent `a` would reach its stop line at its speed: `a` waits."""
+    t_left = left_turn_clear_s(net, connector_fid, occ, a.ident)
+    return t_left > 0.0 and t_left + LEFT_TURN_AFTER_S > to_line_m / max(a.v, 1.0)
+
+
 def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm, stop_idm) -> None:
     gap, v_lead = lane_leader(net, a.path, a.s, float(a.size[0]), a.ident, occ)
     i = a.path.index_at(a.s)
@@ -427,10 +440,14 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
                 red, t_red = net.light_state(ln.fid, t)
                 busy = junction_busy.get(ln.intersection_fid, set()) - {ln.phase}
                 busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident) \
-                    or (ln.turn == "left" and must_yield(net, ln.fid, occ, a.ident))
+                    or (ln.turn == "left" and must_yield(net, ln.fid, occ, a.ident)) \
+                    or (ln.turn != "left" and _left_turn_first(net, ln.fid, occ, a, line - front))
                 t_clear = time_to_cover(start + ln.length + 0.5 * a.size[0] + 1.0 - a.s, a.v, 1.4, v0) + 0.5
                 if not red and not busy and t_red > t_clear:
-                    a.committed.add(ln.fid)
+                    # a permissive left turn is committed to only once it can no longer stop comfortably
+                    # short of the line (oncoming traffic is checked again every step until then)
+                    if ln.turn != "left" or line - front < 2.0 + a.v ** 2 / 6.0:
+                        a.committed.add(ln.fid)
                 elif not red and not busy and a.v ** 2 / (2 * max(line - front, 0.1)) > 3.0:
                     a.committed.add(ln.fid)
                 else:

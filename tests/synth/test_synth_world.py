@@ -27,10 +27,12 @@ from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, LanePath, Occupancy,
-                                     corner_inset, place_on_walk)
+from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, LEFT_CONFLICT_M,
+                                     LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset, crossing_lefts,
+                                     left_turn_clear_s, place_on_walk)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
-                                   _step_pedestrian, crosswalk_approaches, driving_commands, simulate_log)
+                                   LIT_STOP_SETBACK_M, _left_turn_first, _step_pedestrian, _step_vehicle,
+                                   crosswalk_approaches, driving_commands, simulate_log)
 
 SMALL_NET = NetworkConfig(grid_nodes_x=3, grid_nodes_y=3)
 TINY = SynthConfig(logs=3, frames_per_log=16, maps=2, seed=3, network=SMALL_NET)
@@ -511,3 +513,62 @@ def test_corners_are_rounded_right_of_the_centre_line():
     cx, cy, h = car.path.pose_at(0.5 * ln.length)
     left = -math.sin(h) * (x - cx) + math.cos(h) * (y - cy)
     assert left == pytest.approx(-CORNER_INSET_M, abs=1e-9)
+
+
+def test_a_started_left_turn_goes_first():
+    """A permissive left turner that has started (on its connector, or committed on the lane before it)
+    holds back the straight traffic it crosses until it is clear of the conflict; one waiting at its line
+    or past the conflict does not."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    straight = next(ln for ln in net.lanes.values() if ln.kind == "connector" and ln.lit and ln.turn == "straight"
+                    and crossing_lefts(net, ln.fid))
+    (lf, s_end), = crossing_lefts(net, straight.fid)
+    left = net.lanes[lf]
+    assert left.turn == "left" and straight.fid in left.yield_to and 0.0 < s_end <= left.length
+    gaps = np.linalg.norm(left.xy[:, None] - straight.xy[None], axis=-1).min(axis=1)
+    assert gaps.min() < 1.0 and gaps[left.s > s_end].min() >= LEFT_CONFLICT_M  # they cross; past s_end, clear
+    occ = Occupancy()
+    assert left_turn_clear_s(net, straight.fid, occ, -1) == 0.0
+    occ.add(lf, 2.0, 5.0, 4.6, 7)  # on the connector, its rear 0.3 m into it
+    assert left_turn_clear_s(net, straight.fid, occ, -1) == pytest.approx((s_end - 2.0 + 2.3) / 5.0)
+    assert left_turn_clear_s(net, straight.fid, occ, 7) == 0.0  # its own occupancy
+    past = Occupancy()
+    past.add(lf, s_end + 2.4, 5.0, 4.6, 7)
+    assert left_turn_clear_s(net, straight.fid, past, -1) == 0.0
+    pred = left.predecessors[0]
+    waiting = Occupancy()
+    waiting.add(pred, net.lanes[pred].length - 3.0, 0.0, 4.6, 8)
+    waiting.next_turn[8] = "left"
+    assert left_turn_clear_s(net, straight.fid, waiting, -1) == 0.0  # at its line, not committed: yields
+    waiting.left_committed.add(8)
+    assert left_turn_clear_s(net, straight.fid, waiting, -1) == pytest.approx((3.0 + s_end + 2.3) / 2.0)
+
+    t_left = left_turn_clear_s(net, straight.fid, occ, -1)
+    car = Agent(9, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [straight.fid]))
+    car.v = 10.0
+    assert _left_turn_first(net, straight.fid, occ, car, 10.0 * (t_left + LEFT_TURN_AFTER_S) - 1.0)
+    assert not _left_turn_first(net, straight.fid, occ, car, 10.0 * (t_left + LEFT_TURN_AFTER_S) + 1.0)
+    assert not _left_turn_first(net, straight.fid, past, car, 0.0)
+
+
+def test_a_left_turn_is_committed_to_only_near_its_line():
+    """A car that will turn left on green with no oncoming traffic keeps checking until it can no longer
+    stop comfortably short of the line (so a car that appears meanwhile is still yielded to); a car going
+    straight commits as soon as it decides to go."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    left, straight = next((ln, net.lanes[c]) for ln in net.lanes.values()
+                          if ln.kind == "connector" and ln.lit and ln.turn == "left"
+                          for c in net.lanes[ln.predecessors[0]].successors if net.lanes[c].turn == "straight")
+    pred = net.lanes[left.predecessors[0]]
+    t = next(t for t in np.arange(0.0, 200.0, 0.5) if net.light_state(left.fid, t)[1] > 12.0)  # green a while
+
+    def committed(conn, to_line_m: float) -> bool:
+        car = Agent(3, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [pred.fid, conn.fid]), v0=10.0)
+        car.v = 10.0
+        car.s = pred.length - LIT_STOP_SETBACK_M - to_line_m - 2.3  # front to_line_m short of the stop line
+        _step_vehicle(net, car, t, 0.1, Occupancy(), {}, {}, IDMParams(), IDMParams(time_gap_s=0.8, min_gap_m=0.5))
+        return conn.fid in car.committed
+
+    reach = 2.0 + 10.0 ** 2 / 6.0  # the car's comfortable stop from 10 m/s, plus 2 m
+    assert not committed(left, reach + 5.0) and committed(left, reach - 2.0)
+    assert committed(straight, reach + 5.0)
