@@ -19,8 +19,7 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy,
-                      corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
+                      Occupancy, corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
                       left_turn_clear_s, must_yield, time_to_cover, wander_at)
 
 
