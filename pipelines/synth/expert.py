@@ -534,16 +534,75 @@ class Ego:
                     return False
         return tl.length - s_t > l_lc + 12.0
 
+    def _pass_extent(self, lane, lead_i: int, s_obs0: float, ramp_m: float, objs: dict[str, np.ndarray],
+                     chain: bool = True) -> tuple[float, float]:
+        """What one pass of the blocking static object `lead_i` (its rear at path arc length s_obs0) goes by:
+        (path arc length where the passed objects end, their left edge m from the reference, left positive).
+
+        Passed: the blocking object; every static object within 12 m of it (a work zone is several cones and
+        a barrier) on the ego's side of the road (cars parked across the road are not in the way); and, in a
+        chain, every static object that would stand within the pass clearance of the ego back at the lane's
+        centre before its return (`ramp_m` long, starting 9 m after the passed objects) is over: the ego
+        stays out instead of heading back in at a car parked a little into the lane 20 m on (NAVSIM's TTC
+        projects its box straight along the heading, into that car). `chain=False`: the blocking object
+        and its group only, the pass ending at the blocking object's far end (the shortest pass).
+        """
+        cfg = self.cfg
+        idx = np.nonzero(objs["static"] & (np.hypot(objs["xy"][:, 0] - self.x, objs["xy"][:, 1] - self.y)
+                                           < s_obs0 - self.s + 150.0))[0]
+        geo: dict[int, tuple[float, float, float, float]] = {}  # object -> (s, d, lateral, longitudinal half extent)
+        for i in idx:
+            hint = self.s + float(np.hypot(objs["xy"][i, 0] - self.x, objs["xy"][i, 1] - self.y))
+            s_i, d_i = self.path.project(objs["xy"][i], hint, window_m=25.0)
+            rel = float(objs["yaw"][i]) - float(self.path.pose_at(s_i)[2])
+            ln, wd = float(objs["size"][i][0]), float(objs["size"][i][1])
+            geo[int(i)] = (s_i, d_i, 0.5 * (abs(ln * np.sin(rel)) + abs(wd * np.cos(rel))),
+                           0.5 * (abs(ln * np.cos(rel)) + abs(wd * np.sin(rel))))
+        lead_xy = objs["xy"][lead_i]
+        passed = {lead_i} | {i for i in geo if np.hypot(*(objs["xy"][i] - lead_xy)) < 12.0
+                             and geo[i][1] <= 0.5 * lane.width_m + 0.5}
+        end = s_obs0 + float(objs["size"][lead_i][0])
+        if not chain:
+            return end, max(geo[i][1] + geo[i][2] for i in passed)
+        end = max(end, max(geo[i][0] + geo[i][3] for i in passed))
+        in_way = -(0.5 * EGO_WIDTH_M + cfg.pass_clearance_m)  # a left edge beyond this is in the ego's way
+        while True:
+            more = {i for i in geo if i not in passed and s_obs0 < geo[i][0] - geo[i][3] < end + 9.0 + ramp_m
+                    and geo[i][1] + geo[i][2] > in_way and geo[i][1] <= 0.5 * lane.width_m + 0.5}
+            if not more:
+                break
+            passed |= more
+            end = max(end, max(geo[i][0] + geo[i][3] for i in more))
+        return end, max(geo[i][1] + geo[i][2] for i in passed)
+
+    def _pass_conflicts(self, lane, onc, up0: float, dn1: float, occ: Occupancy) -> bool:
+        """Whether a pass through the oncoming lane `onc` from path arc length up0 to dn1 is ruled out now:
+        a crosswalk in the zone, or an oncoming car that reaches it before the ego has left it."""
+        net = self.net
+        lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
+        if any(c0 - 5.0 < dn1 - lane_start and c1 + 5.0 > up0 - lane_start for c0, c1, _ in lane.crosswalks):
+            return True  # never stop in the oncoming lane for people crossing: no overtaking over a crosswalk
+        dist = dn1 - self.s  # time to leave the zone, accelerating at 1.5 m/s^2 from the current speed
+        t_man = (-self.v + np.sqrt(self.v ** 2 + 3.0 * dist)) / 1.5 + 1.0
+        zone_end = dn1 + 10.0
+        # an oncoming car conflicts if it reaches the manoeuvre zone before the ego has left it
+        for so, vo, lo, io in occ.by_lane.get(onc.fid, ()):
+            s_eq = lane_start + lane.length * (1.0 - so / onc.length)
+            if s_eq > self.s - 5.0 and s_eq - vo * t_man < zone_end:
+                return True
+        for pred in onc.predecessors:
+            for pp in [pred] + list(net.lanes[pred].predecessors):
+                base = lane_start + lane.length + (net.lanes[pred].length if pp != pred else 0.0)
+                for so, vo, lo, io in occ.by_lane.get(pp, ()):
+                    if base + net.lanes[pp].length - so - vo * t_man < zone_end:
+                        return True
+        return False
+
     def _maybe_overtake(self, lane, s_in, gap, lead_i, objs, occ) -> None:
         net, cfg = self.net, self.cfg
         if lane.oncoming_fid is None or len(net.roadblocks[lane.group_fid].lane_fids) != 1 or gap < 4.0:
             return
-        size = objs["size"][lead_i]
         s_obs0 = self.s + EGO_FRONT_M + gap
-        s_obs1 = s_obs0 + float(size[0])
-        lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
-        if s_obs1 + 30.0 > lane_start + lane.length:
-            return
         # the shift out takes about lane_change_time_s at the current speed (at least 6 m, from a stop behind
         # the obstacle): when it does not fit before the obstacle, keep slowing down behind it and decide again
         up1 = s_obs0 - cfg.pass_shift_done_m
@@ -552,40 +611,20 @@ class Ego:
         if available < required:
             return
         up0 = up1 - min(available, max(required, 28.0))
-        dn0 = s_obs1 + 9.0
-        dn1 = dn0 + float(np.clip(cfg.lane_change_time_s * max(self.v, 6.0), 20.0, 45.0))
-        s_lane0 = lane_start
-        if any(c0 - 5.0 < dn1 - s_lane0 and c1 + 5.0 > up0 - s_lane0 for c0, c1, _ in lane.crosswalks):
-            return  # never stop in the oncoming lane for people crossing: no overtaking over a crosswalk
+        ramp_m = float(np.clip(cfg.lane_change_time_s * max(self.v, 6.0), 20.0, 45.0))  # the return's length
+        lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
         onc = net.lanes[lane.oncoming_fid]
-        dist = dn1 - self.s  # time to leave the zone, accelerating at 1.5 m/s^2 from the current speed
-        t_man = (-self.v + np.sqrt(self.v ** 2 + 3.0 * dist)) / 1.5 + 1.0
-        zone_end = dn1 + 10.0
-        # an oncoming car conflicts if it reaches the manoeuvre zone before the ego has left it
-        for so, vo, lo, io in occ.by_lane.get(onc.fid, ()):
-            s_eq = lane_start + lane.length * (1.0 - so / onc.length)
-            if s_eq > self.s - 5.0 and s_eq - vo * t_man < zone_end:
-                return
-        for pred in onc.predecessors:
-            for pp in [pred] + list(net.lanes[pred].predecessors):
-                base = lane_start + lane.length + (net.lanes[pred].length if pp != pred else 0.0)
-                for so, vo, lo, io in occ.by_lane.get(pp, ()):
-                    if base + net.lanes[pp].length - so - vo * t_man < zone_end:
-                        return
-        # shift only as far as the obstacle needs (its left edge + ego half width + clearance), at most
+        # the whole chain of obstacles in one pass where it fits, else the blocking one (and its group)
+        for chain in (True, False):
+            s_obs1, left_edge = self._pass_extent(lane, lead_i, s_obs0, ramp_m, objs, chain)
+            dn0 = s_obs1 + 9.0
+            dn1 = dn0 + ramp_m
+            if s_obs1 + 30.0 <= lane_start + lane.length and not self._pass_conflicts(lane, onc, up0, dn1, occ):
+                break
+        else:
+            return
+        # shift only as far as the obstacles need (their left edge + ego half width + clearance), at most
         # to the oncoming lane's centre: a car pulled over onto the shoulder is passed within the own lane
-        # (every static object within 12 m of the blocking one: a work zone is several cones and a barrier)
-        # (only things on the ego's side of the road: cars parked across the road are not in the way)
-        near = np.nonzero(objs["static"] & (np.hypot(*(objs["xy"] - objs["xy"][lead_i]).T) < 12.0))[0]
-        left_edge = -np.inf
-        h_obs = self.path.pose_at(s_obs0)[2]
-        for i in near:
-            _, d_i = self.path.project(objs["xy"][i], s_obs0, window_m=20.0)
-            if d_i > 0.5 * lane.width_m + 0.5 and i != lead_i:
-                continue
-            rel = float(objs["yaw"][i]) - h_obs
-            sz = objs["size"][i]
-            left_edge = max(left_edge, d_i + 0.5 * (abs(sz[0] * np.sin(rel)) + abs(sz[1] * np.cos(rel))))
         w_full = 0.5 * (lane.width_m + onc.width_m)
         # the largest shift that keeps the ego's centre (1.46 m ahead of the rear axle, so off the reference
         # while the heading turns) in its lane, with room for the wander and NAVSIM's re-simulation

@@ -23,6 +23,7 @@ from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
 from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
+from pipelines.synth.expert import Ego, ExpertConfig
 from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
@@ -572,3 +573,31 @@ def test_a_left_turn_is_committed_to_only_near_its_line():
     reach = 2.0 + 10.0 ** 2 / 6.0  # the car's comfortable stop from 10 m/s, plus 2 m
     assert not committed(left, reach + 5.0) and committed(left, reach - 2.0)
     assert committed(straight, reach + 5.0)
+
+
+def test_one_pass_goes_by_the_obstacles_the_return_would_head_at():
+    """Passing a blocking cone, the expert also goes by a car parked a little into its lane 20 m after it
+    (heading back in at it fails NAVSIM's TTC), but not by one at the kerb or by things across the road;
+    the shortest pass (`chain=False`) ends at the cone."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    lane = next(ln for ln in net.lanes.values() if ln.kind == "lane" and ln.oncoming_fid is not None
+                and ln.length > 120.0 and np.abs(ln.curvature).max() < 1e-3)
+    ego = Ego(net, lane.fid, 10.0, 8.0, ExpertConfig(), np.random.default_rng(0))
+
+    def at(s: float, d: float) -> list[float]:
+        x, y, h = ego.path.pose_at(s)
+        return [x - d * math.sin(h), y + d * math.cos(h), h]
+
+    cone, car_in, car_kerb, across = at(40.0, 0.0), at(65.0, -1.3), at(90.0, -2.9), at(55.0, 3.5)
+    sizes = [[0.4, 0.4, 0.7], [4.6, 1.9, 1.6], [4.6, 1.9, 1.6], [4.6, 1.9, 1.6]]
+    objs = {"xy": np.array([p[:2] for p in (cone, car_in, car_kerb, across)]),
+            "yaw": np.array([p[2] for p in (cone, car_in, car_kerb, across)]),
+            "size": np.array(sizes), "static": np.ones(4, bool)}
+    ramp = 32.0
+    end, left = ego._pass_extent(lane, 0, 39.8, ramp, objs)
+    assert end == pytest.approx(65.0 + 2.3, abs=0.05) and left == pytest.approx(0.2, abs=0.01)
+    end0, left0 = ego._pass_extent(lane, 0, 39.8, ramp, objs, chain=False)
+    assert end0 == pytest.approx(39.8 + 0.4) and left0 == pytest.approx(0.2, abs=0.01)
+    # beyond the return's reach (the cone's far end + 9 m + the ramp), a car in the lane is a new pass
+    objs["xy"][1] = at(40.2 + 9.0 + ramp + 4.0, -1.3)[:2]
+    assert ego._pass_extent(lane, 0, 39.8, ramp, objs)[0] == pytest.approx(39.8 + 0.4, abs=0.05)
