@@ -375,6 +375,24 @@ class Ego:
             a = min(a, (v_here - self.v) / 1.0)
         return a if a < 0 else np.inf
 
+    def _stop_distance(self, dt: float = 0.1) -> float:
+        """Metres the ego needs to stop from its speed and acceleration, braking as `step` brakes for a stop
+        line it can just make: towards max_decel_mps2 (eased off at low speed, `soft_stop_s`) at the firm
+        jerk limit. A decision to go is not flipped to a stop that overshoots the line: the ego would then
+        stand with its front in the connector, which NAVSIM's TLC fails for the whole red phase (or, having
+        crept in, be committed and cross it on red)."""
+        cfg = self.cfg
+        v, a, d = self.v, self.a, 0.0
+        for _ in range(200):
+            if v <= 0.0:
+                break
+            a = float(np.clip(max(-cfg.max_decel_mps2, -v / cfg.soft_stop_s), a - cfg.firm_jerk_mps3 * dt,
+                              a + cfg.firm_jerk_mps3 * dt))
+            v_new = max(0.0, v + a * dt)
+            d += 0.5 * (v + v_new) * dt
+            v = v_new
+        return d
+
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
                   occ: Occupancy, lead: tuple[float, float] = (np.inf, 0.0)) -> tuple[float, str]:
@@ -433,8 +451,8 @@ class Ego:
             if not red and not busy and t_red > t_clear:
                 self.go_lit.add(ln.fid)  # go (re-checked every step until the front is past the line)
                 continue
-            if ln.fid in self.go_lit and not red and need > cfg.max_decel_mps2:
-                continue  # decided to go and too close to stop comfortably: keep going
+            if ln.fid in self.go_lit and not red and (need > cfg.max_decel_mps2 or self._stop_distance() > gap):
+                continue  # decided to go and too close to stop short of the line: keep going
             self.go_lit.discard(ln.fid)
             why = "red" if red else ("junction_busy" if cross else "exit_blocked" if box_full
                                      else "yield" if yield_left else "amber")

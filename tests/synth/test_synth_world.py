@@ -601,3 +601,25 @@ def test_one_pass_goes_by_the_obstacles_the_return_would_head_at():
     # beyond the return's reach (the cone's far end + 9 m + the ramp), a car in the lane is a new pass
     objs["xy"][1] = at(40.2 + 9.0 + ramp + 4.0, -1.3)[:2]
     assert ego._pass_extent(lane, 0, 39.8, ramp, objs)[0] == pytest.approx(39.8 + 0.4, abs=0.05)
+
+
+def test_stop_distance_follows_the_braking_law():
+    """Ego._stop_distance: braking at max_decel_mps2 from the start is v^2 / 2D plus the soft stop's tail
+    (under 2 m); starting from accelerating, the firm-jerk ramp to -D comes first (distance v t + a t^2 / 2
+    - j t^3 / 6 over t = (a + D) / j, then the rest from the speed it leaves)."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    lane = next(ln for ln in net.lanes.values() if ln.kind == "lane")
+    ego = Ego(net, lane.fid, 1.0, 10.0, ExpertConfig(), np.random.default_rng(0))
+    cfg = ego.cfg
+    big_d, j = cfg.max_decel_mps2, cfg.firm_jerk_mps3
+
+    def dist(v: float, a: float) -> float:
+        ego.v, ego.a = v, a
+        return ego._stop_distance()
+
+    assert 100.0 / (2 * big_d) <= dist(10.0, -big_d) < 100.0 / (2 * big_d) + 2.0
+    t = (1.8 + big_d) / j
+    v1 = 10.0 + 1.8 * t - 0.5 * j * t * t
+    # (in 0.1 s steps that change the acceleration before they integrate, as `step` does: within v dt)
+    assert dist(10.0, 1.8) == pytest.approx(10.0 * t + 0.9 * t * t - j * t ** 3 / 6 + dist(v1, -big_d), abs=1.0)
+    assert dist(0.0, 0.0) == 0.0 and dist(5.0, 0.0) < dist(8.0, 0.0) < dist(8.0, 1.0)
