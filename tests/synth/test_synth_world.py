@@ -29,8 +29,8 @@ from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, LEFT_CONFLICT_M,
-                                     LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset, crossing_lefts,
-                                     left_turn_clear_s, place_on_walk)
+                                     LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset,
+                                     crossing_lefts, left_turn_clear_s, place_on_walk)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
                                    LIT_STOP_SETBACK_M, _left_turn_first, _step_pedestrian, _step_vehicle,
                                    crosswalk_approaches, driving_commands, simulate_log)
