@@ -20,7 +20,7 @@ import numpy as np
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
                       Occupancy, corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
-                      left_turn_clear_s, must_yield, time_to_cover, wander_at)
+                      left_turn_first, must_yield, time_to_cover, wander_at)
 
 
 @dataclass(frozen=True)
@@ -432,9 +432,7 @@ class Ego:
             yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1, cfg.left_turn_gap_s)
             # a left turner from the other side that has started across the ego's connector goes first
             if ln.turn != "left" and not yield_left:
-                t_left = left_turn_clear_s(net, ln.fid, occ, -1)
-                t_in = (stop - front) / max(self.v, 1.0)  # when the ego reaches the line at its speed
-                yield_left = t_left > 0.0 and t_left + cfg.left_turn_after_s > t_in
+                yield_left = left_turn_first(net, ln.fid, occ, -1, self.v, stop - front, cfg.left_turn_after_s)
             busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
@@ -552,18 +550,19 @@ class Ego:
                     return False
         return tl.length - s_t > l_lc + 12.0
 
-    def _pass_extent(self, lane, lead_i: int, s_obs0: float, ramp_m: float, objs: dict[str, np.ndarray],
-                     chain: bool = True) -> tuple[float, float]:
-        """What one pass of the blocking static object `lead_i` (its rear at path arc length s_obs0) goes by:
-        (path arc length where the passed objects end, their left edge m from the reference, left positive).
+    def _pass_extent(self, lane, lead_i: int, s_obs0: float, ramp_m: float, objs: dict[str, np.ndarray]
+                     ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """What one pass of the blocking static object `lead_i` (its rear at path arc length s_obs0) goes by,
+        the whole chain first and then the shortest pass: ((path arc length where the passed objects end,
+        their left edge m from the reference, left positive), (the same for the shortest pass)).
 
         Passed: the blocking object; every static object within 12 m of it (a work zone is several cones and
         a barrier) on the ego's side of the road (cars parked across the road are not in the way); and, in a
         chain, every static object that would stand within the pass clearance of the ego back at the lane's
         centre before its return (`ramp_m` long, starting 9 m after the passed objects) is over: the ego
         stays out instead of heading back in at a car parked a little into the lane 20 m on (NAVSIM's TTC
-        projects its box straight along the heading, into that car). `chain=False`: the blocking object
-        and its group only, the pass ending at the blocking object's far end (the shortest pass).
+        projects its box straight along the heading, into that car). The shortest pass: the blocking object
+        and its group only, ending at the blocking object's far end.
         """
         cfg = self.cfg
         idx = np.nonzero(objs["static"] & (np.hypot(objs["xy"][:, 0] - self.x, objs["xy"][:, 1] - self.y)
@@ -580,8 +579,7 @@ class Ego:
         passed = {lead_i} | {i for i in geo if np.hypot(*(objs["xy"][i] - lead_xy)) < 12.0
                              and geo[i][1] <= 0.5 * lane.width_m + 0.5}
         end = s_obs0 + float(objs["size"][lead_i][0])
-        if not chain:
-            return end, max(geo[i][1] + geo[i][2] for i in passed)
+        shortest = (end, max(geo[i][1] + geo[i][2] for i in passed))
         end = max(end, max(geo[i][0] + geo[i][3] for i in passed))
         in_way = -(0.5 * EGO_WIDTH_M + cfg.pass_clearance_m)  # a left edge beyond this is in the ego's way
         while True:
@@ -591,7 +589,7 @@ class Ego:
                 break
             passed |= more
             end = max(end, max(geo[i][0] + geo[i][3] for i in more))
-        return end, max(geo[i][1] + geo[i][2] for i in passed)
+        return (end, max(geo[i][1] + geo[i][2] for i in passed)), shortest
 
     def _pass_conflicts(self, lane, onc, up0: float, dn1: float, occ: Occupancy) -> bool:
         """Whether a pass through the oncoming lane `onc` from path arc length up0 to dn1 is ruled out now:
@@ -633,8 +631,7 @@ class Ego:
         lane_start = self.path.starts[self.path.lane_at(self.s)[0]]
         onc = net.lanes[lane.oncoming_fid]
         # the whole chain of obstacles in one pass where it fits, else the blocking one (and its group)
-        for chain in (True, False):
-            s_obs1, left_edge = self._pass_extent(lane, lead_i, s_obs0, ramp_m, objs, chain)
+        for s_obs1, left_edge in self._pass_extent(lane, lead_i, s_obs0, ramp_m, objs):
             dn0 = s_obs1 + 9.0
             dn1 = dn0 + ramp_m
             if s_obs1 + 30.0 <= lane_start + lane.length and not self._pass_conflicts(lane, onc, up0, dn1, occ):

@@ -406,6 +406,15 @@ def left_turn_clear_s(net: RoadNetwork, connector_fid: int, occ: Occupancy, iden
     return t
 
 
+def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int, v: float, to_line_m: float,
+                    after_s: float = LEFT_TURN_AFTER_S) -> bool:
+    """A left turner across connector `connector_fid` has started (`left_turn_clear_s`) and is not clear of
+    it `after_s` before vehicle `ident`, to_line_m short of its stop line at v m/s (at least 1), would reach
+    the line: that vehicle waits."""
+    t_left = left_turn_clear_s(net, connector_fid, occ, ident)
+    return t_left > 0.0 and t_left + after_s > to_line_m / max(v, 1.0)
+
+
 def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
                 horizon_m: float = 60.0) -> tuple[float, float]:
     """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path (inf if none)."""

@@ -28,7 +28,7 @@ from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
                       Occupancy, crosswalk_blocked, crosswalk_people, draw_wander, exit_blocked, idm_scalar, lane_leader,
-                      LEFT_TURN_AFTER_S, left_turn_clear_s, must_yield, place_on_walk, random_lane_walk, time_to_cover)
+                      left_turn_first, must_yield, place_on_walk, random_lane_walk, time_to_cover)
 
 FRAME_DT_S = 0.5
 BASE_TIME = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc)
@@ -309,10 +309,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
                 ln = net.lanes[fid]
                 k = a.path.lane_at(a.s)[0]
                 if ln.kind == "lane" and k + 1 < len(a.path.fids):
-                    nxt = net.lanes[a.path.fids[k + 1]]
-                    occ.next_turn[a.ident] = nxt.turn
-                    if nxt.turn == "left" and nxt.fid in a.committed:
-                        occ.left_committed.add(a.ident)
+                    _note_next_turn(occ, a.ident, net.lanes[a.path.fids[k + 1]], a.committed)
                 if ln.kind == "connector" and ln.lit:
                     junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
         _, efid, es_in = ego.path.lane_at(ego.s)
@@ -323,10 +320,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
             occ.add(onc.fid, onc.length - es_in - 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
         ek = ego.path.lane_at(ego.s)[0]
         if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
-            enxt = net.lanes[ego.path.fids[ek + 1]]
-            occ.next_turn[-1] = enxt.turn
-            if enxt.turn == "left" and enxt.fid in ego.committed:
-                occ.left_committed.add(-1)
+            _note_next_turn(occ, -1, net.lanes[ego.path.fids[ek + 1]], ego.committed)
         if eln.kind == "connector" and eln.lit:
             junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
         crosswalk_busy = crosswalk_people(net, agents)
@@ -369,6 +363,14 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
                      maneuvers=man_tr, reasons=why_tr)
 
 
+def _note_next_turn(occ: Occupancy, ident: int, nxt, committed: set[int]) -> None:
+    """Record in `occ` the turn of connector `nxt`, next after the lane vehicle `ident` is on, and whether
+    it has committed to it as a permissive left turn (`committed`: the connectors it has committed to)."""
+    occ.next_turn[ident] = nxt.turn
+    if nxt.turn == "left" and nxt.fid in committed:
+        occ.left_committed.add(ident)
+
+
 def _route_roadblocks(net: RoadNetwork, lane_trace: list[int], ego: Ego) -> list[int]:
     route: list[int] = []
     fids = list(lane_trace)
@@ -394,13 +396,6 @@ CROSSWALK_LOOKBACK_M = 70.0
 #: corner): a car turning right out of the crossing road passes just in front of the waiting queue, and
 #: NAVSIM's TTC projects it 0.9 s ahead along its heading, which points at the queue mid-turn
 LIT_STOP_SETBACK_M = 4.0
-
-
-def _left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, a: Agent, to_line_m: float) -> bool:
-    """A left turner across connector `connector_fid` has started (`traffic.left_turn_clear_s`) and is not
-    clear of it LEFT_TURN_AFTER_S before agent `a` would reach its stop line at its speed: `a` waits."""
-    t_left = left_turn_clear_s(net, connector_fid, occ, a.ident)
-    return t_left > 0.0 and t_left + LEFT_TURN_AFTER_S > to_line_m / max(a.v, 1.0)
 
 
 def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm, stop_idm) -> None:
@@ -441,7 +436,7 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
                 busy = junction_busy.get(ln.intersection_fid, set()) - {ln.phase}
                 busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident) \
                     or (ln.turn == "left" and must_yield(net, ln.fid, occ, a.ident)) \
-                    or (ln.turn != "left" and _left_turn_first(net, ln.fid, occ, a, line - front))
+                    or (ln.turn != "left" and left_turn_first(net, ln.fid, occ, a.ident, a.v, line - front))
                 t_clear = time_to_cover(start + ln.length + 0.5 * a.size[0] + 1.0 - a.s, a.v, 1.4, v0) + 0.5
                 if not red and not busy and t_red > t_clear:
                     # a permissive left turn is committed to only once it can no longer stop comfortably

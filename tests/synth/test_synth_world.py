@@ -30,9 +30,9 @@ from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, LEFT_CONFLICT_M,
                                      LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset,
-                                     crossing_lefts, left_turn_clear_s, place_on_walk)
+                                     crossing_lefts, left_turn_clear_s, left_turn_first, place_on_walk)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
-                                   LIT_STOP_SETBACK_M, _left_turn_first, _step_pedestrian, _step_vehicle,
+                                   LIT_STOP_SETBACK_M, _step_pedestrian, _step_vehicle,
                                    crosswalk_approaches, driving_commands, simulate_log)
 
 SMALL_NET = NetworkConfig(grid_nodes_x=3, grid_nodes_y=3)
@@ -545,11 +545,9 @@ def test_a_started_left_turn_goes_first():
     assert left_turn_clear_s(net, straight.fid, waiting, -1) == pytest.approx((3.0 + s_end + 2.3) / 2.0)
 
     t_left = left_turn_clear_s(net, straight.fid, occ, -1)
-    car = Agent(9, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [straight.fid]))
-    car.v = 10.0
-    assert _left_turn_first(net, straight.fid, occ, car, 10.0 * (t_left + LEFT_TURN_AFTER_S) - 1.0)
-    assert not _left_turn_first(net, straight.fid, occ, car, 10.0 * (t_left + LEFT_TURN_AFTER_S) + 1.0)
-    assert not _left_turn_first(net, straight.fid, past, car, 0.0)
+    assert left_turn_first(net, straight.fid, occ, 9, 10.0, 10.0 * (t_left + LEFT_TURN_AFTER_S) - 1.0)
+    assert not left_turn_first(net, straight.fid, occ, 9, 10.0, 10.0 * (t_left + LEFT_TURN_AFTER_S) + 1.0)
+    assert not left_turn_first(net, straight.fid, past, 9, 10.0, 0.0)
 
 
 def test_a_left_turn_is_committed_to_only_near_its_line():
@@ -578,7 +576,7 @@ def test_a_left_turn_is_committed_to_only_near_its_line():
 def test_one_pass_goes_by_the_obstacles_the_return_would_head_at():
     """Passing a blocking cone, the expert also goes by a car parked a little into its lane 20 m after it
     (heading back in at it fails NAVSIM's TTC), but not by one at the kerb or by things across the road;
-    the shortest pass (`chain=False`) ends at the cone."""
+    the shortest pass ends at the cone."""
     net = network_for("us-ma-boston", 0, NetworkConfig())
     lane = next(ln for ln in net.lanes.values() if ln.kind == "lane" and ln.oncoming_fid is not None
                 and ln.length > 120.0 and np.abs(ln.curvature).max() < 1e-3)
@@ -594,13 +592,12 @@ def test_one_pass_goes_by_the_obstacles_the_return_would_head_at():
             "yaw": np.array([p[2] for p in (cone, car_in, car_kerb, across)]),
             "size": np.array(sizes), "static": np.ones(4, bool)}
     ramp = 32.0
-    end, left = ego._pass_extent(lane, 0, 39.8, ramp, objs)
+    (end, left), (end0, left0) = ego._pass_extent(lane, 0, 39.8, ramp, objs)
     assert end == pytest.approx(65.0 + 2.3, abs=0.05) and left == pytest.approx(0.2, abs=0.01)
-    end0, left0 = ego._pass_extent(lane, 0, 39.8, ramp, objs, chain=False)
     assert end0 == pytest.approx(39.8 + 0.4) and left0 == pytest.approx(0.2, abs=0.01)
     # beyond the return's reach (the cone's far end + 9 m + the ramp), a car in the lane is a new pass
     objs["xy"][1] = at(40.2 + 9.0 + ramp + 4.0, -1.3)[:2]
-    assert ego._pass_extent(lane, 0, 39.8, ramp, objs)[0] == pytest.approx(39.8 + 0.4, abs=0.05)
+    assert ego._pass_extent(lane, 0, 39.8, ramp, objs)[0][0] == pytest.approx(39.8 + 0.4, abs=0.05)
 
 
 def test_stop_distance_follows_the_braking_law():
