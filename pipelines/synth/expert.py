@@ -20,7 +20,7 @@ import numpy as np
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
                       Occupancy, corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
-                      left_turn_first, must_yield, time_to_cover, wander_at)
+                      left_turn_first, must_yield, time_to_clear, wander_at)
 
 
 @dataclass(frozen=True)
@@ -118,6 +118,7 @@ class Ego:
         self.lane_fid = start_fid
         self.ref_heading = h
         self.odo = 0.0
+        self._a_lat, self._a_lat_path = np.zeros(0), None  # `_speed_caps`' per-lane bound, for this path
         self.why = "free"             # what limits the speed this step (see `step`)
         self.wander = draw_wander(rng, cfg.wander_amplitude_m, cfg.wander_wavelength_m)
 
@@ -358,16 +359,22 @@ class Ego:
             return self.cfg.right_turn_lateral_accel_mps2
         return self.cfg.max_lateral_accel_mps2
 
+    def _speed_caps(self, lo: int, hi: int) -> np.ndarray:
+        """(hi - lo,) the curve speed (m/s) at path samples lo..hi-1: `_lateral_accel` of their lane over the
+        curvature there."""
+        p = self.path
+        if self._a_lat_path is not p:  # the per-lane bound, once per path
+            self._a_lat, self._a_lat_path = np.array([self._lateral_accel(self.net.lanes[f]) for f in p.fids]), p
+        return np.sqrt(self._a_lat[p.lane_idx[lo:hi]] / np.maximum(np.abs(p.curvature[lo:hi]), 1e-4))
+
     def _curve_accel(self) -> float:
         p = self.path
         lo = int(np.searchsorted(p.s, self.s))
         hi = int(np.searchsorted(p.s, self.s + max(40.0, self.v * self.v / 2.0 + 20.0)))
         if hi <= lo:
             return np.inf
-        k = np.abs(p.curvature[lo:hi])
         ds = np.maximum(p.s[lo:hi] - self.s, 0.0)
-        a_lat = np.array([self._lateral_accel(self.net.lanes[f]) for f in p.fids])[p.lane_idx[lo:hi]]
-        v_c = np.sqrt(a_lat / np.maximum(k, 1e-4))
+        v_c = self._speed_caps(lo, hi)
         need = (v_c ** 2 - self.v ** 2) / (2.0 * np.maximum(ds, 2.0))
         a = float(np.min(need))
         v_here = float(v_c[0])
@@ -436,14 +443,17 @@ class Ego:
             busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
             clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
-            v_lim = float(min(ln.speed_limit_mps,
-                              np.sqrt(self._lateral_accel(ln) / max(np.abs(ln.curvature).max(), 1e-4))))
+            lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
+            v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
             if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
-                v_lim = min(v_lim, max(lead[1], 1.5))
+                v_cap = np.minimum(v_cap, max(lead[1], 1.5))
             # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
             # while braking for the light would otherwise flip back to a stop that is then too late
             v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)
-            t_clear = time_to_cover(clear, max(v_go, 0.0), cfg.clear_accel_mps2, max(v_lim, 1.5)) + cfg.clear_margin_s
+            # the approach at the lane's speed, braking into the connector's curve speeds (point by point)
+            x = np.concatenate([[self.s], p.s[lo:hi]])
+            t_clear = time_to_clear(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
+                                    cfg.idm.comfort_decel_mps2) + cfg.clear_margin_s
             gap = stop - front
             need = self.v ** 2 / (2.0 * max(gap, 0.1))
             if not red and not busy and t_red > t_clear:

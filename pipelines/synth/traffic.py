@@ -334,6 +334,26 @@ def time_to_cover(distance_m: float, v: float, accel_mps2: float = 1.4, v_max: f
     return (v_max - v) / accel_mps2 + (distance_m - d_acc) / v_max
 
 
+def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float, decel_mps2: float) -> float:
+    """Seconds to drive from x[0] to x[-1] starting at speed v, as fast as the speed caps allow.
+
+    Args:
+        x: (n,) increasing arc lengths (m), n >= 2; v_cap: (n,) the speed allowed at each (m/s: the lane's
+            limit, a curve's speed); accel_mps2 / decel_mps2: the acceleration and the braking that connect
+            speeds between points (a speed above the braking envelope at x[0] is braked down to it).
+    The speed profile is the largest one under the caps that accelerates / brakes no harder than that:
+    v(x_i) = min_j cap_j^2 + 2 a (x_i - x_j) for j <= i (with v at x[0]) and + 2 d (x_j - x_i) for j >= i.
+    """
+    x, v_cap = np.asarray(x, np.float64), np.maximum(np.asarray(v_cap, np.float64), 1e-3)
+    dx = x[:, None] - x[None, :]  # (n, n): x_i - x_j
+    back = np.min(np.where(dx <= 0.0, v_cap[None, :] ** 2 - 2.0 * decel_mps2 * dx, np.inf), axis=1)
+    fwd = np.min(np.where(dx >= 0.0, back[None, :] + 2.0 * accel_mps2 * dx, np.inf), axis=1)
+    speed = np.sqrt(np.minimum(fwd, v * v + 2.0 * accel_mps2 * (x - x[0])))
+    # exact for piecewise constant acceleration: each step covered at its mean speed
+    mean = 0.5 * (speed[1:] + speed[:-1])
+    return float(np.sum(np.diff(x) / np.maximum(mean, 1e-3)))
+
+
 def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:
     """"Don't block the box": True if the lane after a connector has no room for this vehicle."""
     nxt = net.lanes[connector_fid].successors[0]

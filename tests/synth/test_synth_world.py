@@ -30,7 +30,8 @@ from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, LEFT_CONFLICT_M,
                                      LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset,
-                                     crossing_lefts, left_turn_clear_s, left_turn_first, place_on_walk)
+                                     crossing_lefts, left_turn_clear_s, left_turn_first, place_on_walk,
+                                     time_to_clear, time_to_cover)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
                                    LIT_STOP_SETBACK_M, _step_pedestrian, _step_vehicle,
                                    crosswalk_approaches, driving_commands, simulate_log)
@@ -620,3 +621,33 @@ def test_stop_distance_follows_the_braking_law():
     # (in 0.1 s steps that change the acceleration before they integrate, as `step` does: within v dt)
     assert dist(10.0, 1.8) == pytest.approx(10.0 * t + 0.9 * t * t - j * t ** 3 / 6 + dist(v1, -big_d), abs=1.0)
     assert dist(0.0, 0.0) == 0.0 and dist(5.0, 0.0) < dist(8.0, 0.0) < dist(8.0, 1.0)
+
+
+def test_time_to_clear_follows_the_fastest_profile_under_the_caps():
+    """traffic.time_to_clear: with one cap it is the closed form (accelerate at a to the cap, then hold);
+    a slow section ahead (a turn's curve speed) slows only the metres braked into it and itself -- the
+    approach keeps its speed (the old estimate covered the whole distance at the curve speed, and the ego
+    stood at green lights it had 12 s to clear); raising a cap never makes it slower."""
+    x = np.linspace(0.0, 50.0, 101)
+    for v0 in (0.0, 5.0, 12.0):
+        assert time_to_clear(x, np.full(101, 10.0), v0, 1.8, 2.0) == pytest.approx(
+            time_to_cover(50.0, v0, 1.8, 10.0), rel=2e-3)
+    cap = np.where(x < 30.0, 13.0, 4.0)
+    # by hand, from 10 m/s: accelerate until sqrt(100 + 3.6 x) meets the braking envelope sqrt(16 + 4 (30 - x))
+    # at x = 36 / 7.6, brake at 2 m/s^2 to 4 m/s at x = 30, then 20 m at 4 m/s
+    xm = 36.0 / 7.6
+    vm = math.sqrt(100.0 + 3.6 * xm)
+    by_hand = (vm - 10.0) / 1.8 + (vm - 4.0) / 2.0 + 20.0 / 4.0
+    assert time_to_clear(x, cap, 10.0, 1.8, 2.0) == pytest.approx(by_hand, rel=2e-3)
+    assert by_hand < 50.0 / 4.0 - 3.0
+    # a speed above the envelope at the start is braked down to it
+    assert time_to_clear(x, cap, 20.0, 1.8, 2.0) == pytest.approx(time_to_clear(x, cap, 11.66, 1.8, 2.0), rel=1e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        caps = rng.uniform(1.0, 15.0, 101)
+        faster = caps + rng.uniform(0.0, 3.0, 101) * (rng.random(101) < 0.3)
+        v0 = float(rng.uniform(0.0, 12.0))
+        t = time_to_clear(x, caps, v0, 1.8, 2.0)
+        assert time_to_clear(x, faster, v0, 1.8, 2.0) <= t + 1e-9
+        assert t >= 50.0 / caps.max() - 1e-9
+
