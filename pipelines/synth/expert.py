@@ -620,6 +620,8 @@ class Ego:
             for pp in [pred] + list(net.lanes[pred].predecessors):
                 base = lane_start + lane.length + (net.lanes[pred].length if pp != pred else 0.0)
                 for so, vo, lo, io in occ.by_lane.get(pp, ()):
+                    if pp != pred and occ.next_fid.get(io, pred) != pred:
+                        continue  # it turns elsewhere at the junction, not into the oncoming lane
                     if base + net.lanes[pp].length - so - vo * t_man < zone_end:
                         return True
         return False

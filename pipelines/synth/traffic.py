@@ -280,6 +280,7 @@ class Occupancy:
     def __init__(self) -> None:
         self.by_lane: dict[int, list[tuple[float, float, float, int]]] = {}
         self.next_turn: dict[int, str] = {}   # agent id -> turn of the next connector (agents on lanes)
+        self.next_fid: dict[int, int] = {}    # agent id -> fid of that connector
         self.left_committed: set[int] = set()  # ids on lanes committed to the permissive left turn next
 
     def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:

@@ -651,3 +651,32 @@ def test_time_to_clear_follows_the_fastest_profile_under_the_caps():
         assert time_to_clear(x, faster, v0, 1.8, 2.0) <= t + 1e-9
         assert t >= 50.0 / caps.max() - 1e-9
 
+
+def test_a_pass_waits_only_for_oncoming_cars_that_come_into_the_oncoming_lane():
+    """Ego._pass_conflicts: a car on a lane before the junction ahead conflicts with a pass only if it turns
+    into the oncoming lane (`Occupancy.next_fid`); one turning elsewhere does not, and one whose turn is
+    not known is counted."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+
+    def upstream(ln):  # (connector into the oncoming lane, the lane before it, another connector from there)
+        for pred in net.lanes[ln.oncoming_fid].predecessors:
+            for pp in net.lanes[pred].predecessors:
+                other = [f for f in net.lanes[pp].successors if f != pred]
+                if other:
+                    return pred, pp, other[0]
+        return None
+
+    lane = next(ln for ln in net.lanes.values() if ln.kind == "lane" and ln.oncoming_fid is not None
+                and ln.length > 80.0 and not ln.crosswalks and upstream(ln) is not None)
+    pred, pp, other = upstream(lane)
+    ego = Ego(net, lane.fid, 10.0, 0.0, ExpertConfig(), np.random.default_rng(0))
+    onc = net.lanes[lane.oncoming_fid]
+    occ = Occupancy()
+    occ.add(pp, net.lanes[pp].length - 5.0, 10.0, 4.6, 7)  # 5 m before its line at 10 m/s
+    zone = (15.0, lane.length - 10.0)  # a pass up to 10 m before the junction, from a standstill
+    assert ego._pass_conflicts(lane, onc, *zone, occ)
+    occ.next_fid[7] = pred
+    assert ego._pass_conflicts(lane, onc, *zone, occ)
+    occ.next_fid[7] = other
+    assert not ego._pass_conflicts(lane, onc, *zone, occ)
+
