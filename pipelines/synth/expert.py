@@ -67,6 +67,11 @@ class ExpertConfig:
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     #: static obstacles: extra standing gap, so that there is room to steer around them (about 9 m in all)
     static_extra_gap_m: float = 6.0
+    #: an obstacle that cannot be passed (a stream of oncoming cars, a crosswalk, the lane's end) is waited
+    #: for this long at that distance; then the expert pulls up to the normal standing gap behind it, as a
+    #: driver queues behind a broken-down car, and passes it no more (NAVSIM's EP compares the wait with
+    #: PDM-Closed's, which stops 1 m behind it: 9 m back, every frame of the wait scored EP 0)
+    static_wait_s: float = 6.0
     soft_stop_s: float = 0.8
     #: a pass's shift out is complete when the rear axle is this far short of the obstacle's rear (the front
     #: bumper about 1 m short of it): NAVSIM's TTC projects the ego 0.9 s ahead along its heading, and a
@@ -119,6 +124,8 @@ class Ego:
         self.ref_heading = h
         self.odo = 0.0
         self._a_lat, self._a_lat_path = np.zeros(0), None  # `_speed_caps`' per-lane bound, for this path
+        self.wait_since: float | None = None  # waiting behind a static obstacle (`_note_wait`)
+        self.wait_at = np.nan
         self.why = "free"             # what limits the speed this step (see `step`)
         self.wander = draw_wander(rng, cfg.wander_amplitude_m, cfg.wander_wavelength_m)
 
@@ -282,7 +289,7 @@ class Ego:
         self.ref_heading = p.pose_at(self.s)[2]
         gap, v_lead, lead_i, lead_static = self.corridor_leader(objs)
 
-        if decide and not self.ramps_active():
+        if decide and not self.ramps_active() and not self._queued(t, gap, lead_static):
             self.maneuver = ""
             self._maybe_change_lane(lane_fid, s_in, k, gap, lead_i, lead_static, objs, occ)
             p = self.path
@@ -292,8 +299,10 @@ class Ego:
 
         # --- longitudinal
         v0 = float(p.speed[min(int(np.searchsorted(p.s, self.s)), len(p.s) - 1)])
-        # static obstacles: stop well back, so that there is room to steer around them
-        acc = float(idm_accel(self.v, v0, gap - (cfg.static_extra_gap_m if lead_static else 0.0), v_lead, cfg.idm))
+        # static obstacles: stop well back, so that there is room to steer around them (unless given up on)
+        self._note_wait(t, gap, lead_static)
+        extra = cfg.static_extra_gap_m if lead_static and not self._queued(t, gap, lead_static) else 0.0
+        acc = float(idm_accel(self.v, v0, gap - extra, v_lead, cfg.idm))
         lead_name = str(objs["name"][lead_i]) if lead_i >= 0 else ""
         # the leader along the lane graph: vehicles ahead on the planned lanes and on connectors merging
         # into the same lane (aligned at the merge point), which the corridor sees late or not at all
@@ -351,6 +360,24 @@ class Ego:
         self.v, self.a = v_new, acc
         self.odo += v_mid * dt
         self._trim()
+
+    # ------------------------------------------------------------------ waiting behind a static obstacle
+    def _note_wait(self, t: float, gap: float, lead_static: bool) -> None:
+        """Track how long the ego has stood at the passing distance behind the same static obstacle (its rear
+        at path arc length `wait_at`, within 2 m): `wait_since` is when it came to rest there, None if not."""
+        s_obs = self.s + EGO_FRONT_M + gap
+        same = lead_static and abs(s_obs - self.wait_at) < 2.0
+        if lead_static and self.v < 0.3 and gap < self.cfg.idm.min_gap_m + self.cfg.static_extra_gap_m + 3.0:
+            if self.wait_since is None or not same:
+                self.wait_since, self.wait_at = t, s_obs
+        elif not same:
+            self.wait_since = None
+
+    def _queued(self, t: float, gap: float, lead_static: bool) -> bool:
+        """True once the ego has waited `static_wait_s` behind the static obstacle ahead without a pass: it
+        then pulls up to the normal standing gap and no longer tries to pass it."""
+        return (lead_static and self.wait_since is not None and t - self.wait_since >= self.cfg.static_wait_s
+                and abs(self.s + EGO_FRONT_M + gap - self.wait_at) < 2.0)
 
     # ------------------------------------------------------------------ constraints
     def _lateral_accel(self, lane) -> float:

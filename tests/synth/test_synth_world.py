@@ -680,3 +680,37 @@ def test_a_pass_waits_only_for_oncoming_cars_that_come_into_the_oncoming_lane():
     occ.next_fid[7] = other
     assert not ego._pass_conflicts(lane, onc, *zone, occ)
 
+
+def test_the_expert_queues_behind_an_obstacle_it_cannot_pass(monkeypatch):
+    """Behind a broken-down car it cannot pass (here: every pass ruled out, as by a stream of oncoming cars),
+    the expert stands at the passing distance (~9 m) for static_wait_s, then pulls up to the normal standing
+    gap (3 m) and tries no pass; where the pass is possible it goes round."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    lane = next(ln for ln in net.lanes.values() if ln.kind == "lane" and ln.oncoming_fid is not None
+                and ln.length > 110.0 and np.abs(ln.curvature).max() < 2e-3 and not ln.crosswalks
+                and len(net.roadblocks[ln.group_fid].lane_fids) == 1)
+
+    def drive(cfg: ExpertConfig, seconds: float) -> list[tuple[float, float, str]]:
+        ego = Ego(net, lane.fid, 5.0, 6.0, cfg, np.random.default_rng(0))
+        x, y, h = ego.path.pose_at(70.0)
+        objs = {"xy": np.array([[x, y]]), "yaw": np.array([h]), "size": np.array([[4.6, 1.9, 1.6]]),
+                "vxy": np.zeros((1, 2)), "static": np.ones(1, bool), "is_vru": np.zeros(1, bool),
+                "ident": np.array([5]), "name": np.array(["vehicle"], dtype=object)}
+        out = []
+        for step in range(int(seconds * 10)):
+            ego.step(step * 0.1, 0.1, objs, Occupancy(), {}, {}, decide=(step % 5 == 0))
+            out.append((step * 0.1, 70.0 - 2.3 - ego.s - EGO_FRONT_M, ego.maneuver))  # bumper gap
+        return out
+
+    monkeypatch.setattr(Ego, "_pass_conflicts", lambda self, *a: True)
+    cfg = ExpertConfig(static_wait_s=6.0)
+    run = drive(cfg, 40.0)
+    rest = next(t for t, g, m in run if g < cfg.idm.min_gap_m + cfg.static_extra_gap_m + 1.0 and
+                run[int(round(t * 10)) + 1][1] > g - 0.02)  # came (almost) to rest at the passing distance
+    waiting = [g for t, g, m in run if rest + 1.0 < t < rest + cfg.static_wait_s - 0.5]
+    assert min(waiting) > cfg.idm.min_gap_m + cfg.static_extra_gap_m - 1.0
+    assert run[-1][1] == pytest.approx(cfg.idm.min_gap_m, abs=0.6) and not any(m for _, _, m in run)
+    never = drive(ExpertConfig(static_wait_s=1e9), 40.0)
+    assert never[-1][1] > cfg.idm.min_gap_m + cfg.static_extra_gap_m - 1.0
+    monkeypatch.undo()
+    assert any(m == "overtake" for _, _, m in drive(cfg, 20.0))
