@@ -343,7 +343,8 @@ def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
             limit, a curve's speed); accel_mps2 / decel_mps2: the acceleration and the braking that connect
             speeds between points (a speed above the braking envelope at x[0] is braked down to it).
     The speed profile is the largest one under the caps that accelerates / brakes no harder than that:
-    v(x_i) = min_j cap_j^2 + 2 a (x_i - x_j) for j <= i (with v at x[0]) and + 2 d (x_j - x_i) for j >= i.
+    b_i = min over j >= i of cap_j^2 + 2 d (x_j - x_i) (braking in time for every cap ahead), then
+    v(x_i)^2 = min(min over j <= i of b_j + 2 a (x_i - x_j), v^2 + 2 a (x_i - x_0)).
     """
     x, v_cap = np.asarray(x, np.float64), np.maximum(np.asarray(v_cap, np.float64), 1e-3)
     dx = x[:, None] - x[None, :]  # (n, n): x_i - x_j
