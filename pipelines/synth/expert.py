@@ -427,6 +427,23 @@ class Ego:
             v = v_new
         return d
 
+    def _junction_clear_s(self, s_end: float, lead: tuple[float, float]) -> float:
+        """Seconds (with clear_margin_s) until the ego's rear is 1 m past path arc length s_end (a lit
+        connector's end): the approach at the lane's speed, braking into the connector's curve speeds point by
+        point (`traffic.time_to_clear`); `lead` (bumper gap m, speed m/s) inside that stretch sets the pace."""
+        cfg, p = self.cfg, self.path
+        clear = s_end + EGO_REAR_M + 1.0 - self.s
+        lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
+        v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
+        if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
+            v_cap = np.minimum(v_cap, max(lead[1], 1.5))
+        # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
+        # while braking for the light would otherwise flip back to a stop that is then too late
+        v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)
+        x = np.concatenate([[self.s], p.s[lo:hi]])
+        return time_to_clear(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
+                             cfg.idm.comfort_decel_mps2) + cfg.clear_margin_s
+
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
                   occ: Occupancy, lead: tuple[float, float] = (np.inf, 0.0)) -> tuple[float, str]:
@@ -469,21 +486,9 @@ class Ego:
                 yield_left = left_turn_first(net, ln.fid, occ, -1, self.v, stop - front, cfg.left_turn_after_s)
             busy = cross or box_full or yield_left
             red, t_red = net.light_state(ln.fid, t)
-            clear = start + ln.length + EGO_REAR_M + 1.0 - self.s
-            lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
-            v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
-            if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
-                v_cap = np.minimum(v_cap, max(lead[1], 1.5))
-            # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
-            # while braking for the light would otherwise flip back to a stop that is then too late
-            v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)
-            # the approach at the lane's speed, braking into the connector's curve speeds (point by point)
-            x = np.concatenate([[self.s], p.s[lo:hi]])
-            t_clear = time_to_clear(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
-                                    cfg.idm.comfort_decel_mps2) + cfg.clear_margin_s
             gap = stop - front
             need = self.v ** 2 / (2.0 * max(gap, 0.1))
-            if not red and not busy and t_red > t_clear:
+            if not red and not busy and t_red > self._junction_clear_s(start + ln.length, lead):
                 self.go_lit.add(ln.fid)  # go (re-checked every step until the front is past the line)
                 continue
             if ln.fid in self.go_lit and not red and (need > cfg.max_decel_mps2 or self._stop_distance() > gap):
