@@ -279,8 +279,7 @@ class Occupancy:
 
     def __init__(self) -> None:
         self.by_lane: dict[int, list[tuple[float, float, float, int]]] = {}
-        self.next_turn: dict[int, str] = {}   # agent id -> turn of the next connector (agents on lanes)
-        self.next_fid: dict[int, int] = {}    # agent id -> fid of that connector
+        self.next_fid: dict[int, int] = {}    # agent id -> fid of the next connector (agents on lanes)
         self.left_committed: set[int] = set()  # ids on lanes committed to the permissive left turn next
 
     def add(self, fid: int, s: float, v: float, length: float, ident: int) -> None:
@@ -375,7 +374,7 @@ def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int,
                 continue
             if lane.kind == "connector":
                 return True
-            if occ.next_turn.get(io) == "left":
+            if io in occ.next_fid and net.lanes[occ.next_fid[io]].turn == "left":
                 continue  # opposing left turns pass each other
             dist = lane.length - so - 0.5 * lo
             if dist < 4.0 + vo * gap_s and (vo > 0.5 or dist < 10.0):

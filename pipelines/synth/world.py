@@ -364,9 +364,8 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
 
 
 def _note_next_turn(occ: Occupancy, ident: int, nxt, committed: set[int]) -> None:
-    """Record in `occ` the connector `nxt` (and its turn), next after the lane vehicle `ident` is on, and whether
-    it has committed to it as a permissive left turn (`committed`: the connectors it has committed to)."""
-    occ.next_turn[ident] = nxt.turn
+    """Record in `occ` the connector `nxt`, next after the lane vehicle `ident` is on, and whether it has
+    committed to it as a permissive left turn (`committed`: the connectors it has committed to)."""
     occ.next_fid[ident] = nxt.fid
     if nxt.turn == "left" and nxt.fid in committed:
         occ.left_committed.add(ident)

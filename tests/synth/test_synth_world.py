@@ -540,7 +540,7 @@ def test_a_started_left_turn_goes_first():
     pred = left.predecessors[0]
     waiting = Occupancy()
     waiting.add(pred, net.lanes[pred].length - 3.0, 0.0, 4.6, 8)
-    waiting.next_turn[8] = "left"
+    waiting.next_fid[8] = lf  # bound for the left turn
     assert left_turn_clear_s(net, straight.fid, waiting, -1) == 0.0  # at its line, not committed: yields
     waiting.left_committed.add(8)
     assert left_turn_clear_s(net, straight.fid, waiting, -1) == pytest.approx((3.0 + s_end + 2.3) / 2.0)
