@@ -362,22 +362,26 @@ class Ego:
         self._trim()
 
     # ------------------------------------------------------------------ waiting behind a static obstacle
+    def _waited_for(self, gap: float, lead_static: bool) -> bool:
+        """The static obstacle ahead (`gap` m past the front bumper) is the one waited for: its rear within
+        2 m of path arc length `wait_at`."""
+        return lead_static and abs(self.s + EGO_FRONT_M + gap - self.wait_at) < 2.0
+
     def _note_wait(self, t: float, gap: float, lead_static: bool) -> None:
         """Track how long the ego has stood at the passing distance behind the same static obstacle (its rear
-        at path arc length `wait_at`, within 2 m): `wait_since` is when it came to rest there, None if not."""
-        s_obs = self.s + EGO_FRONT_M + gap
-        same = lead_static and abs(s_obs - self.wait_at) < 2.0
+        at path arc length `wait_at`): `wait_since` is when it came to rest there, None if not."""
+        same = self._waited_for(gap, lead_static)
         if lead_static and self.v < 0.3 and gap < self.cfg.idm.min_gap_m + self.cfg.static_extra_gap_m + 3.0:
             if self.wait_since is None or not same:
-                self.wait_since, self.wait_at = t, s_obs
+                self.wait_since, self.wait_at = t, self.s + EGO_FRONT_M + gap
         elif not same:
             self.wait_since = None
 
     def _queued(self, t: float, gap: float, lead_static: bool) -> bool:
         """True once the ego has waited `static_wait_s` behind the static obstacle ahead without a pass: it
         then pulls up to the normal standing gap and no longer tries to pass it."""
-        return (lead_static and self.wait_since is not None and t - self.wait_since >= self.cfg.static_wait_s
-                and abs(self.s + EGO_FRONT_M + gap - self.wait_at) < 2.0)
+        return (self.wait_since is not None and t - self.wait_since >= self.cfg.static_wait_s
+                and self._waited_for(gap, lead_static))
 
     # ------------------------------------------------------------------ constraints
     def _lateral_accel(self, lane) -> float:
