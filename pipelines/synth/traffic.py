@@ -377,7 +377,8 @@ def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int,
             if io in occ.next_fid and net.lanes[occ.next_fid[io]].turn == "left":
                 continue  # opposing left turns pass each other
             dist = lane.length - so - 0.5 * lo
-            if dist < 4.0 + vo * gap_s and (vo > 0.5 or dist < 10.0):
+            # waiting at the line (which lit approaches set back LIT_STOP_SETBACK_M) or coming within gap_s
+            if dist < 10.0 or (vo > 0.5 and dist < 4.0 + vo * gap_s):
                 return True
     return False
 
@@ -436,6 +437,11 @@ def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident:
     return t_left > 0.0 and t_left + after_s > to_line_m / max(v, 1.0)
 
 
+#: a vehicle that has turned off onto another connector from the same lane is in the way of those behind
+#: until its rear is this far into that connector (where the two connectors have come apart)
+DIVERGE_CLEAR_M = 6.0
+
+
 def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
                 horizon_m: float = 60.0) -> tuple[float, float]:
     """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path (inf if none)."""
@@ -448,11 +454,15 @@ def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, iden
         fid = path.fids[k]
         lane = net.lanes[fid]
         cands = list(occ.by_lane.get(fid, ()))
-        if lane.kind == "connector":  # merging siblings: same entry lane
-            for sib in net.lanes[lane.successors[0]].predecessors:
-                if sib != fid:
+        if lane.kind == "connector":
+            for sib in net.lanes[lane.successors[0]].predecessors:  # merging siblings: same exit lane
+                if sib != fid and sib not in lane_drop_siblings(net, fid):  # (lane drops: lane_drop_leader)
                     sl = net.lanes[sib].length
                     cands += [(lane.length - (sl - so), vo, lo, io) for so, vo, lo, io in occ.by_lane.get(sib, ())]
+            for sib in net.lanes[lane.predecessors[0]].successors:  # diverging siblings: same entry lane,
+                if sib != fid:  # in the way until they are clear of the shared start
+                    cands += [(so, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(sib, ())
+                              if so - 0.5 * lo < DIVERGE_CLEAR_M]
         for so, vo, lo, io in cands:
             if io == ident:
                 continue
@@ -464,4 +474,61 @@ def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, iden
                 best_gap, best_v = gap, vo
         if best_gap < np.inf:
             break
+    gap, v = lane_drop_leader(net, path, s, own_len, ident, occ, horizon_m)
+    return (gap, v) if gap < best_gap else (best_gap, best_v)
+
+
+#: at a lane drop, a vehicle standing (slower than this, m/s) on the lane before its connector, at its line
+#: or in a queue, is not lined up with the other lane's: cars wait side by side and settle the order once
+#: they move
+LANE_DROP_WAITING_MPS = 1.0
+
+
+def lane_drop_siblings(net: RoadNetwork, connector_fid: int) -> frozenset[int]:
+    """The connectors that run into the same exit lane as `connector_fid` from another lane of the same road:
+    a lane drop across a junction (two or three lanes of one road whose connectors feed one exit lane).
+    Cached per network."""
+    cache = net.__dict__.setdefault("_lane_drop_siblings", {})
+    if connector_fid not in cache:
+        ln = net.lanes[connector_fid]
+        entry = net.lanes[ln.predecessors[0]]
+        cache[connector_fid] = frozenset(
+            sib for sib in net.lanes[ln.successors[0]].predecessors
+            if sib != connector_fid and net.lanes[net.lanes[sib].predecessors[0]].group_fid == entry.group_fid
+            and net.lanes[sib].predecessors[0] != entry.fid)
+    return cache[connector_fid]
+
+
+def lane_drop_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
+                     horizon_m: float = 60.0) -> tuple[float, float]:
+    """Gap (bumper to bumper m; negative while the other is alongside) and speed of the vehicle to follow at
+    the first lane drop ahead on `path` (within `horizon_m`); inf if none. The vehicles bound for the drop's
+    other connectors, on them or moving on the lanes before them (`LANE_DROP_WAITING_MPS`), are lined up by
+    their distance to the merge (the exit lane's start), and each follows the ones ahead of it (at a tie, within 1 um, the lower id goes
+    first), so the merge is settled on the approach and, since "ahead" is the same comparison seen from
+    either side, no two vehicles ever wait for each other."""
+    k0, _, _ = path.lane_at(s)
+    best_gap, best_v = np.inf, 0.0
+    for k in range(k0, len(path.fids)):
+        start = path.starts[k]
+        if start - s > horizon_m:
+            break
+        lane = net.lanes[path.fids[k]]
+        if lane.kind != "connector":
+            continue
+        to_merge = start + lane.length - s
+        for sib in lane_drop_siblings(net, lane.fid):
+            sl = net.lanes[sib].length
+            pre = net.lanes[sib].predecessors[0]
+            cands = [(sl - so, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(sib, ())]
+            cands += [(sl + net.lanes[pre].length - so, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(pre, ())
+                      if occ.next_fid.get(io) == sib and vo >= LANE_DROP_WAITING_MPS]
+            for other_to_merge, vo, lo, io in cands:
+                ahead = to_merge - other_to_merge  # how far the other is ahead, lined up at the merge
+                tie = abs(ahead) < 1e-6  # (the two sides add the lengths up in different orders)
+                if io != ident and (io < ident if tie else ahead > 0.0):
+                    gap = ahead - 0.5 * (own_len + lo)
+                    if gap < best_gap:
+                        best_gap, best_v = gap, vo
+        break  # the first connector ahead only
     return best_gap, best_v

@@ -103,6 +103,12 @@ class SimResult:
 
 
 # --------------------------------------------------------------------------------------------- setup
+#: no parked car within this distance (centre to centre, m) of the broken-down car or work zone
+PARKED_CLEAR_M = 7.0
+#: vehicles that start the log short of a red light start no faster than they can stop at this for it
+SPAWN_STOP_DECEL_MPS2 = 2.0
+
+
 def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     lanes = [ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0]
     overtake = rng.random() < cfg.overtake_scenario_probability
@@ -192,6 +198,15 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
             np.array([rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.05), rng.uniform(1.45, 1.9)])
         path = LanePath(net, walk).arrays()
         v = float(rng.uniform(0.5, 0.9) * ln.speed_limit_mps)
+        if len(path.fids) > 1 and net.lanes[path.fids[1]].lit:
+            # a light that is red (or about to be) when the log starts, or a permissive left turn (which
+            # yields to oncoming traffic): no car starts too fast to stop for it, none starts past its line
+            to_line = path.starts[1] - LIT_STOP_SETBACK_M - s - 0.5 * float(size[0])
+            if net.lanes[path.fids[1]].turn == "left" \
+                    or net.light_state(path.fids[1], 0.0)[1] < 2.0 + to_line / max(v, 1.0):
+                if to_line < 0.5:
+                    continue
+                v = min(v, math.sqrt(2.0 * SPAWN_STOP_DECEL_MPS2 * (to_line - 0.5)))
         a = Agent(ident, "vehicle", size, path=path, s=s, v=v, v0=ln.speed_limit_mps * rng.uniform(0.85, 1.05))
         agents.append(a)
         ident += 1
@@ -199,11 +214,15 @@ def _spawn(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator):
     # parked cars (shoulders, carparks)
     if len(net.parking_slots):
         d = np.hypot(net.parking_slots[:, 0] - ex, net.parking_slots[:, 1] - ey)
+        # the broken-down car or work zone may stand on the shoulder: no parked car on top of it
+        placed = np.array([[o.x, o.y] for o in agents if o.path is None and o.walk is None]).reshape(-1, 2)
         for j in np.argsort(d, kind="stable")[:cfg.max_parked]:
             if d[j] > cfg.traffic_radius_m:
                 break
             px, py, ph = net.parking_slots[j]
             size = np.array([rng.uniform(4.2, 5.0), rng.uniform(1.8, 2.0), rng.uniform(1.45, 1.8)])
+            if len(placed) and np.min(np.hypot(placed[:, 0] - px, placed[:, 1] - py)) < PARKED_CLEAR_M:
+                continue
             agents.append(Agent(ident, "vehicle", size, float(px), float(py), float(ph)))
             ident += 1
     # pedestrians: crossing at crosswalks, walking on sidewalks
@@ -299,30 +318,7 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
     lit = [i for i in net.intersections.values() if i.lit]
     for step in range(n_total):
         t = step * dt
-        # occupancy of lanes (vehicles and ego)
-        occ = Occupancy()
-        junction_busy: dict[int, set[int]] = {}
-        for a in agents:
-            if a.path is not None and a.active and a.name != "bicycle":  # bicycles ride on the shoulder
-                _, fid, s_in = a.path.lane_at(a.s)
-                occ.add(fid, s_in, a.v, float(a.size[0]), a.ident)
-                ln = net.lanes[fid]
-                k = a.path.lane_at(a.s)[0]
-                if ln.kind == "lane" and k + 1 < len(a.path.fids):
-                    _note_next_turn(occ, a.ident, net.lanes[a.path.fids[k + 1]], a.committed)
-                if ln.kind == "connector" and ln.lit:
-                    junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
-        _, efid, es_in = ego.path.lane_at(ego.s)
-        occ.add(efid, es_in + 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
-        eln = net.lanes[efid]
-        if ego.maneuver == "overtake" and eln.oncoming_fid is not None and float(ego.offset(np.array(ego.s))) > 0.8:
-            onc = net.lanes[eln.oncoming_fid]  # oncoming traffic sees the ego in its lane
-            occ.add(onc.fid, onc.length - es_in - 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
-        ek = ego.path.lane_at(ego.s)[0]
-        if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
-            _note_next_turn(occ, -1, net.lanes[ego.path.fids[ek + 1]], ego.committed)
-        if eln.kind == "connector" and eln.lit:
-            junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
+        occ, junction_busy = traffic_state(net, agents, ego)
         crosswalk_busy = crosswalk_people(net, agents)
         # traffic is advanced every `traffic_substeps` steps and its objects are captured at those steps
         # (before advancing): on the steps in between the captured objects are this much behind time t
@@ -363,6 +359,37 @@ def simulate_log(net: RoadNetwork, cfg: WorldConfig, rng: np.random.Generator) -
                      maneuvers=man_tr, reasons=why_tr)
 
 
+def traffic_state(net: RoadNetwork, agents: list[Agent], ego: Ego) -> tuple[Occupancy, dict[int, set[int]]]:
+    """Who is where at this step: the lane occupancy of the vehicles and the ego (bicycles ride on the
+    shoulder and are not in it) and, per lit intersection, the phase groups with a vehicle inside (on one of
+    its connectors, or committed to one: too close to its line to stop)."""
+    occ = Occupancy()
+    junction_busy: dict[int, set[int]] = {}
+    for a in agents:
+        if a.path is not None and a.active and a.name != "bicycle":
+            k, fid, s_in = a.path.lane_at(a.s)
+            occ.add(fid, s_in, a.v, float(a.size[0]), a.ident)
+            ln = net.lanes[fid]
+            if ln.kind == "lane" and k + 1 < len(a.path.fids):
+                nxt = net.lanes[a.path.fids[k + 1]]
+                _note_next_turn(occ, a.ident, nxt, a.committed)
+                if nxt.lit and nxt.fid in a.committed:
+                    junction_busy.setdefault(nxt.intersection_fid, set()).add(nxt.phase)
+            if ln.kind == "connector" and ln.lit:
+                junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
+    ek, efid, es_in = ego.path.lane_at(ego.s)
+    occ.add(efid, es_in + 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
+    eln = net.lanes[efid]
+    if ego.maneuver == "overtake" and eln.oncoming_fid is not None and float(ego.offset(np.array(ego.s))) > 0.8:
+        onc = net.lanes[eln.oncoming_fid]  # oncoming traffic sees the ego in its lane
+        occ.add(onc.fid, onc.length - es_in - 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
+    if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
+        _note_next_turn(occ, -1, net.lanes[ego.path.fids[ek + 1]], ego.committed)
+    if eln.kind == "connector" and eln.lit:
+        junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
+    return occ, junction_busy
+
+
 def _note_next_turn(occ: Occupancy, ident: int, nxt, committed: set[int]) -> None:
     """Record in `occ` the connector `nxt`, next after the lane vehicle `ident` is on, and whether it has
     committed to it as a permissive left turn (`committed`: the connectors it has committed to)."""
@@ -398,14 +425,32 @@ CROSSWALK_LOOKBACK_M = 70.0
 LIT_STOP_SETBACK_M = 4.0
 
 
+#: other vehicles take curves at up to this lateral acceleration (m/s^2), and none slower than
+#: AGENT_MIN_CURVE_MPS
+AGENT_LAT_ACCEL_MPS2 = 2.0
+AGENT_MIN_CURVE_MPS = 3.0
+
+
+def _curve_speed(curvature: float) -> float:
+    """The speed (m/s) at which other vehicles take a curve of |curvature| (1/m)."""
+    return max(math.sqrt(AGENT_LAT_ACCEL_MPS2 / max(curvature, 1e-4)), AGENT_MIN_CURVE_MPS)
+
+
+def _connector_speed(net: RoadNetwork, ln) -> float:
+    """Other vehicles' curve speed through connector `ln` (its tightest point; cached per network)."""
+    cache = net.__dict__.setdefault("_agent_connector_speed", {})
+    if ln.fid not in cache:
+        cache[ln.fid] = _curve_speed(float(np.max(np.abs(ln.curvature))))
+    return cache[ln.fid]
+
+
 def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm, stop_idm) -> None:
     gap, v_lead = lane_leader(net, a.path, a.s, float(a.size[0]), a.ident, occ)
     i = a.path.index_at(a.s)
     if a.v0_cache is None or i >= a.v0_cache[0]:  # desired speed (limit, curves), refreshed every ~10 m
         j = a.path.index_at(a.s + 30.0)
         kmax = float(np.max(np.abs(a.path.curvature[i:j + 1])))
-        a.v0_cache = (a.path.index_at(a.s + 10.0), min(a.v0, float(a.path.speed[i]),
-                                                        max(math.sqrt(2.0 / max(kmax, 1e-4)), 3.0)))
+        a.v0_cache = (a.path.index_at(a.s + 10.0), min(a.v0, float(a.path.speed[i]), _curve_speed(kmax)))
     v0 = a.v0_cache[1]
     acc = idm_scalar(a.v, v0, gap, v_lead, idm)
     # stop lines: red lights, busy junctions, busy crosswalks
@@ -437,11 +482,16 @@ def _step_vehicle(net, a: Agent, t, dt, occ, junction_busy, crosswalk_busy, idm,
                 busy = busy or exit_blocked(net, ln.fid, float(a.size[0]), occ, a.ident) \
                     or (ln.turn == "left" and must_yield(net, ln.fid, occ, a.ident)) \
                     or (ln.turn != "left" and left_turn_first(net, ln.fid, occ, a.ident, a.v, line - front))
-                t_clear = time_to_cover(start + ln.length + 0.5 * a.size[0] + 1.0 - a.s, a.v, 1.4, v0) + 0.5
-                if not red and not busy and t_red > t_clear:
-                    # a permissive left turn is committed to only once it can no longer stop comfortably
-                    # short of the line (oncoming traffic is checked again every step until then)
-                    if ln.turn != "left" or line - front < 2.0 + a.v ** 2 / 6.0:
+                # to the connector at the desired speed, through it no faster than its curve speed
+                through = ln.length + 0.5 * a.size[0] + 1.0
+                v_turn = min(v0, _connector_speed(net, ln))
+                t_clear = max(time_to_cover(start - a.s + through, a.v, 1.4, v0),
+                              time_to_cover(start - a.s, a.v, 1.4, v0) + through / v_turn)
+                if not red and not busy and t_red > t_clear + 0.5:
+                    # a junction is committed to only once the vehicle can no longer stop comfortably short of
+                    # the line: until then the light, cross traffic inside the junction, a left turner from the
+                    # other side that has started and (for a left turn) oncoming traffic are checked every step
+                    if line - front < 2.0 + a.v ** 2 / 6.0:
                         a.committed.add(ln.fid)
                 elif not red and not busy and a.v ** 2 / (2 * max(line - front, 0.1)) > 3.0:
                     a.committed.add(ln.fid)

@@ -28,13 +28,14 @@ from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import (CORNER_INSET_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M, LEFT_CONFLICT_M,
-                                     LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_inset,
-                                     crossing_lefts, left_turn_clear_s, left_turn_first, place_on_walk,
-                                     time_to_clear, time_to_cover)
-from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S, WorldConfig,
-                                   LIT_STOP_SETBACK_M, _step_pedestrian, _step_vehicle,
-                                   crosswalk_approaches, driving_commands, simulate_log)
+from pipelines.synth.traffic import (CORNER_INSET_M, DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
+                                     LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
+                                     LanePath, Occupancy, corner_inset, crossing_lefts,
+                                     lane_drop_leader, lane_drop_siblings, lane_leader, left_turn_clear_s,
+                                     left_turn_first, must_yield, place_on_walk, time_to_clear, time_to_cover)
+from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
+                                   SPAWN_STOP_DECEL_MPS2, WorldConfig, LIT_STOP_SETBACK_M, _spawn, _step_pedestrian,
+                                   _step_vehicle, crosswalk_approaches, driving_commands, simulate_log, traffic_state)
 
 SMALL_NET = NetworkConfig(grid_nodes_x=3, grid_nodes_y=3)
 TINY = SynthConfig(logs=3, frames_per_log=16, maps=2, seed=3, network=SMALL_NET)
@@ -219,8 +220,8 @@ def _ego_polygon(pose: np.ndarray) -> shapely.Polygon:
 def city_sims():
     """24 logs of 40 frames on two full-size cities (no I/O)."""
     cfg = WorldConfig(frames_per_log=40, lidar=False)
-    nets = [network_for(c, 1, NetworkConfig()) for c in ("us-nv-las-vegas-strip", "us-ma-boston")]
-    return nets, cfg, [(nets[i % 2], simulate_log(nets[i % 2], cfg, np.random.default_rng([1, i]))) for i in range(24)]
+    nets = [network_for(c, 3, NetworkConfig()) for c in ("us-nv-las-vegas-strip", "us-ma-boston")]
+    return nets, cfg, [(nets[i % 2], simulate_log(nets[i % 2], cfg, np.random.default_rng([3, i]))) for i in range(24)]
 
 
 def test_red_lights_obeyed(city_sims):
@@ -551,10 +552,10 @@ def test_a_started_left_turn_goes_first():
     assert not left_turn_first(net, straight.fid, past, 9, 10.0, 0.0)
 
 
-def test_a_left_turn_is_committed_to_only_near_its_line():
-    """A car that will turn left on green with no oncoming traffic keeps checking until it can no longer
-    stop comfortably short of the line (so a car that appears meanwhile is still yielded to); a car going
-    straight commits as soon as it decides to go."""
+def test_a_junction_is_committed_to_only_near_its_line():
+    """A car that will turn left (or go straight) on green with no conflicting traffic keeps checking until
+    it can no longer stop comfortably short of the line, so a car that appears meanwhile is still yielded
+    to: a started left turn from the other side stops a straight car that had decided to go."""
     net = network_for("us-ma-boston", 0, NetworkConfig())
     left, straight = next((ln, net.lanes[c]) for ln in net.lanes.values()
                           if ln.kind == "connector" and ln.lit and ln.turn == "left"
@@ -571,7 +572,24 @@ def test_a_left_turn_is_committed_to_only_near_its_line():
 
     reach = 2.0 + 10.0 ** 2 / 6.0  # the car's comfortable stop from 10 m/s, plus 2 m
     assert not committed(left, reach + 5.0) and committed(left, reach - 2.0)
-    assert committed(straight, reach + 5.0)
+    assert not committed(straight, reach + 5.0) and committed(straight, reach - 2.0)
+
+    crossed = next(ln for ln in net.lanes.values() if ln.kind == "connector" and ln.lit and ln.turn == "straight"
+                   and crossing_lefts(net, ln.fid))
+    (lf, _), = crossing_lefts(net, crossed.fid)
+    t = next(t for t in np.arange(0.0, 200.0, 0.5) if net.light_state(crossed.fid, t)[1] > 12.0)
+    pred = net.lanes[crossed.predecessors[0]]
+
+    def braking(occ: Occupancy) -> float:
+        car = Agent(3, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [pred.fid, crossed.fid]), v0=10.0)
+        car.v, car.s = 10.0, pred.length - LIT_STOP_SETBACK_M - (reach + 15.0) - 2.3
+        _step_vehicle(net, car, t, 0.1, occ, {}, {}, IDMParams(), IDMParams(time_gap_s=0.8, min_gap_m=0.5))
+        assert crossed.fid not in car.committed
+        return -car.a
+
+    started = Occupancy()
+    started.add(lf, 3.0, 5.0, 4.6, 7)  # a left turner on its connector, across the straight car's path
+    assert braking(Occupancy()) < 0.5 and braking(started) > 1.0
 
 
 def test_one_pass_goes_by_the_obstacles_the_return_would_head_at():
@@ -714,3 +732,146 @@ def test_the_expert_queues_behind_an_obstacle_it_cannot_pass(monkeypatch):
     assert never[-1][1] > cfg.idm.min_gap_m + cfg.static_extra_gap_m - 1.0
     monkeypatch.undo()
     assert any(m == "overtake" for _, _, m in drive(cfg, 20.0))
+
+
+def test_a_left_turn_yields_to_oncoming_cars_waiting_at_their_set_back_line():
+    """Oncoming cars standing at their stop line (set back LIT_STOP_SETBACK_M from the junction) go first
+    when the light turns green; a queue further back, or a car more than gap_s away, does not hold the turn."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    left = next(ln for ln in net.lanes.values() if ln.turn == "left" and ln.lit
+                and any(net.lanes[f].kind == "lane" for f in ln.yield_to))
+    onc = net.lanes[next(f for f in left.yield_to if net.lanes[f].kind == "lane")]
+
+    def yields(dist_m: float, v: float) -> bool:
+        occ = Occupancy()
+        occ.add(onc.fid, onc.length - dist_m - 2.3, v, 4.6, 5)  # front dist_m short of the lane's end
+        return must_yield(net, left.fid, occ, -1)
+
+    assert yields(LIT_STOP_SETBACK_M + 0.5, 0.0)  # waiting at the line: the old rule let the turn go
+    assert not yields(20.0, 0.0)
+    assert yields(40.0, 10.0) and not yields(60.0, 10.0)  # within 4 m + 5 s at 10 m/s, or not
+
+
+def test_a_committed_car_keeps_the_junction_busy_before_it_enters():
+    """`traffic_state`: a vehicle committed to a lit connector (too close to stop) counts as inside the
+    junction for the other phases, like one on the connector; one that can still stop does not."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    conn = next(ln for ln in net.lanes.values() if ln.kind == "connector" and ln.lit)
+    pred = net.lanes[conn.predecessors[0]]
+    far = max((ln for ln in net.lanes.values() if ln.kind == "lane" and ln.length > 60.0),
+              key=lambda ln: float(np.hypot(*(ln.xy[0] - pred.xy[-1]))))
+    ego = Ego(net, far.fid, 5.0, 0.0, ExpertConfig(), np.random.default_rng(0))
+    car = Agent(3, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [pred.fid, conn.fid]), v0=10.0)
+    car.s, car.v = pred.length - 6.0, 8.0
+    _, busy = traffic_state(net, [car], ego)
+    assert conn.intersection_fid not in busy
+    car.committed.add(conn.fid)
+    occ, busy = traffic_state(net, [car], ego)
+    assert busy[conn.intersection_fid] == {conn.phase} and occ.next_fid[3] == conn.fid
+
+
+def test_a_car_turned_off_the_same_lane_is_in_the_way_until_clear_of_the_shared_start():
+    """`lane_leader`: a car that has just turned onto another connector of the same lane still blocks the
+    car behind (their connectors start as one) until its rear is DIVERGE_CLEAR_M into its connector."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    pred = next(ln for ln in net.lanes.values() if ln.kind == "lane" and len(ln.successors) >= 2)
+    own, other = pred.successors[:2]
+    path = LanePath(net, [pred.fid, own, net.lanes[own].successors[0]])
+    s = pred.length - 8.0
+    for rear, seen in ((1.0, True), (DIVERGE_CLEAR_M - 0.5, True), (DIVERGE_CLEAR_M + 0.5, False)):
+        occ = Occupancy()
+        occ.add(other, rear + 2.3, 2.0, 4.6, 4)
+        gap, v = lane_leader(net, path, s, 4.6, -1, occ)
+        if seen:
+            assert gap == pytest.approx(pred.length + rear + 2.3 - s - 4.6) and v == 2.0
+        else:
+            assert gap == np.inf
+
+
+def test_vehicles_start_able_to_stop_and_apart():
+    """At the start of a log no vehicle is too fast to stop (at SPAWN_STOP_DECEL_MPS2) for a light that is
+    red or turns red before it gets there, or for a permissive left turn, or past such a line; no parked car
+    stands on the broken-down car or work zone."""
+    net = network_for("us-nv-las-vegas-strip", 2, NetworkConfig())
+    cfg = WorldConfig(lidar=False)
+    checked = 0
+    for seed in range(40):
+        _, agents = _spawn(net, cfg, np.random.default_rng([2, seed]))
+        for a in agents:
+            if a.path is None or a.name != "vehicle" or len(a.path.fids) < 2 or not net.lanes[a.path.fids[1]].lit:
+                continue
+            nxt = net.lanes[a.path.fids[1]]
+            to_line = a.path.starts[1] - LIT_STOP_SETBACK_M - a.s - 0.5 * a.size[0]
+            if nxt.turn == "left" or net.light_state(nxt.fid, 0.0)[1] < 2.0 + to_line / max(a.v, 1.0):
+                checked += 1
+                assert to_line >= 0.5 and a.v ** 2 <= 2.0 * SPAWN_STOP_DECEL_MPS2 * (to_line - 0.5) + 1e-9
+        static = [a for a in agents if a.path is None and a.walk is None]
+        boxes = [_box(a.x, a.y, a.yaw, a.size) for a in static]
+        for i in range(len(static)):
+            for j in range(i + 1, len(static)):
+                if static[i].name == "vehicle" or static[j].name == "vehicle":
+                    assert not boxes[i].intersects(boxes[j])
+    assert checked > 20
+
+
+def _box(x: float, y: float, yaw: float, size) -> shapely.Polygon:
+    c, s, l, w = math.cos(yaw), math.sin(yaw), 0.5 * size[0], 0.5 * size[1]
+    return shapely.Polygon([(x + c * p - s * q, y + s * p + c * q) for p, q in ((-l, -w), (l, -w), (l, w), (-l, w))])
+
+
+def test_vehicles_never_overlap(city_sims):
+    """In every logged frame no two vehicles' boxes overlap and none overlaps the ego (at junctions, where
+    cars turn off, or at the start of a log), over 24 logs of two full-size cities."""
+    _, _, results = city_sims
+    for _, sim in results:
+        for f, ob in enumerate(sim.frames_objects):
+            e = sim.ego[sim.frame_steps[f]]
+            ego = _ego_polygon(e[:3])
+            boxes = [_box(float(p[0]), float(p[1]), float(h), sz)
+                     for p, h, sz in zip(ob["xy"], ob["yaw"], ob["size"])]
+            veh = [b for b, n in zip(boxes, ob["name"]) if n == "vehicle"]
+            assert not any(ego.intersects(b) for b in boxes), f
+            for i in range(len(veh)):
+                assert not any(veh[i].intersects(veh[j]) for j in range(i + 1, len(veh))), f
+
+
+def test_a_lane_drop_is_settled_on_the_approach_and_never_both_wait():
+    """`lane_drop_leader`: two cars bound for the two connectors of a lane drop, on them or on the lanes
+    before them, are lined up by their distance to the merge; over a sweep of offsets exactly one follows
+    the other -- the one further from the merge, the higher id at a tie -- at the lined-up bumper gap
+    (negative while they are alongside)."""
+    net = network_for("us-nv-las-vegas-strip", 41, NetworkConfig())
+    a_c, b_c = next((ln.fid, min(lane_drop_siblings(net, ln.fid))) for ln in net.lanes.values()
+                    if ln.kind == "connector" and lane_drop_siblings(net, ln.fid))
+    assert a_c in lane_drop_siblings(net, b_c) and net.lanes[a_c].successors == net.lanes[b_c].successors
+    assert net.lanes[a_c].predecessors != net.lanes[b_c].predecessors
+    paths = [LanePath(net, [net.lanes[c].predecessors[0], c, net.lanes[c].successors[0]]) for c in (a_c, b_c)]
+    merge = [p.starts[2] for p in paths]  # the exit lane's start on each path
+    length = 4.6
+    for d_a in (40.0, 12.0):
+        for offset in np.arange(-10.0, 10.01, 0.25):  # b's distance to the merge minus a's
+            d = (d_a, d_a + offset)
+            occ = Occupancy()
+            for ident in (0, 1):
+                k, fid, s_in = paths[ident].lane_at(merge[ident] - d[ident])
+                occ.add(fid, s_in, 8.0, length, ident)
+                if net.lanes[fid].kind == "lane":
+                    occ.next_fid[ident] = (a_c, b_c)[ident]
+            gaps = [lane_drop_leader(net, paths[ident], merge[ident] - d[ident], length, ident, occ)[0]
+                    for ident in (0, 1)]
+            follower = 1 if offset >= 0.0 else 0  # the one further from the merge (at a tie, id 1)
+            assert gaps[1 - follower] == np.inf, (d_a, offset)
+            assert gaps[follower] == pytest.approx(abs(offset) - length), (d_a, offset)
+    occ = Occupancy()
+    occ.add(a_c, net.lanes[a_c].length - 5.0, 3.0, length, 0)  # on its connector, 5 m from the merge
+    assert lane_drop_leader(net, paths[1], merge[1] - 30.0, length, 1, occ) == (pytest.approx(25.0 - length), 3.0)
+    assert lane_leader(net, paths[1], merge[1] - 30.0, length, 1, occ) == (pytest.approx(25.0 - length), 3.0)
+    # one standing at its line (or in a queue) before its connector is not lined up: cars wait side by side
+    pre_a = net.lanes[a_c].predecessors[0]
+    d_a = net.lanes[a_c].length + LIT_STOP_SETBACK_M + 2.3
+    for v, follows in ((0.0, False), (LANE_DROP_WAITING_MPS, True)):
+        occ = Occupancy()
+        occ.add(pre_a, net.lanes[pre_a].length - (d_a - net.lanes[a_c].length), v, length, 0)
+        occ.next_fid[0] = a_c
+        gap, _ = lane_drop_leader(net, paths[1], merge[1] - d_a - 10.0, length, 1, occ)
+        assert (gap == pytest.approx(10.0 - length)) if follows else gap == np.inf
