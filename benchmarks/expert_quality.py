@@ -5,9 +5,10 @@ the expert trajectories (`cddrive extract`), builds the metric caches through `c
 re-scores every scene with the human penalty filter OFF (the expert is the human here, so the filter
 would hide its failures) and, for v2, the two-frame extended comfort chained over consecutive frames of
 each log (the simulated plan of the frame 0.5 s earlier). Prints the mean sub-scores per seed and over all
-seeds pooled (every scene counts once), the failing frames per sub-score, and writes the table as
-expert_quality.md / .json under --out. This is a measurement, not a test. Real human driving on navtest
-scores about 0.95 PDMS (v1): NC 1.0, DAC 1.0, EP 0.875, TTC 1.0, C 0.999.
+seeds pooled (every scene counts once), the failing frames per sub-score and the overlaps in the world
+itself (frames in which the ego's box meets an object's, or two vehicles' boxes meet, read from the written
+logs), and writes the table as expert_quality.md / .json under --out. This is a measurement, not a test.
+Real human driving on navtest scores about 0.95 PDMS (v1): NC 1.0, DAC 1.0, EP 0.875, TTC 1.0, C 0.999.
 
 Usage: python benchmarks/expert_quality.py [--logs 24] [--frames 40] [--seeds 3 4 5] [--workers 2] [--out DIR]
 """
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import shapely
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -31,6 +33,8 @@ from pipelines.pdm.config import get_config  # noqa: E402
 from pipelines.pdm.scorer import score_trajectories  # noqa: E402
 from pipelines.pdm.stages import subscore_columns  # noqa: E402
 from pipelines.pdm.store import MetricCacheStore  # noqa: E402
+from pipelines.scenes.logs import list_logs, read_log  # noqa: E402
+from pipelines.synth.traffic import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M  # noqa: E402
 
 CLI = [str(Path(sys.executable).parent / "cddrive")]  # the console script of this environment
 
@@ -96,6 +100,34 @@ def score_filter_off(d: Path) -> dict[str, dict]:
     return out
 
 
+def _boxes(b: np.ndarray) -> np.ndarray:
+    """Shapely rectangles (N,) of (N, 7) boxes [x, y, z, length, width, height, yaw]: their ground footprint."""
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    hl, hw = 0.5 * b[:, 3], 0.5 * b[:, 4]
+    corners = np.stack([np.stack([b[:, 0] + c * u * hl - s * v * hw, b[:, 1] + s * u * hl + c * v * hw], -1)
+                        for u, v in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1)  # (N, 4, 2)
+    return shapely.polygons(corners)
+
+
+def world_overlaps(root: Path) -> dict[str, int]:
+    """Overlaps in the world itself, read from the written logs: frames in which the ego's box meets an
+    object's, and frames in which two vehicles' boxes meet (a collision the simulation let happen)."""
+    ego = shapely.box(-EGO_REAR_M, -0.5 * EGO_WIDTH_M, EGO_FRONT_M, 0.5 * EGO_WIDTH_M)  # rear-axle frame
+    out = {"frames": 0, "ego_object": 0, "vehicle_vehicle": 0}
+    for path in list_logs(root / "navsim_logs" / "synth"):
+        for frame in read_log(path).frames:
+            out["frames"] += 1
+            ann = frame.annotations
+            if ann is None or not len(ann):
+                continue
+            polys = _boxes(ann.boxes)
+            out["ego_object"] += bool(shapely.intersects(ego, polys).any())
+            veh = polys[ann.names == "vehicle"]
+            i, j = shapely.STRtree(veh).query(veh, predicate="intersects")
+            out["vehicle_vehicle"] += bool((i < j).any())
+    return out
+
+
 #: the columns of the table, per benchmark (NAVSIM's result names)
 COLUMNS = {"v1": ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
                   "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"),
@@ -115,7 +147,9 @@ def _mean(rows: list[dict], key: str) -> float:
 
 def table(per_seed: dict[int, dict]) -> str:
     """Markdown table: one row per (benchmark, seed) and a pooled row per benchmark."""
-    lines = []
+    ov = {k: sum(r["overlaps"][k] for r in per_seed.values()) for k in ("frames", "ego_object", "vehicle_vehicle")}
+    lines = [f"In-world overlaps (frames, of {ov['frames']}): ego-object {ov['ego_object']}, "
+             f"vehicle-vehicle {ov['vehicle_vehicle']}", ""]
     for b in ("v1", "v2"):
         cols = COLUMNS[b]
         name = "PDMS" if b == "v1" else "EPDMS"
@@ -147,8 +181,12 @@ def main() -> None:
         d.mkdir(parents=True, exist_ok=True)
         build(d, a.logs, a.frames, seed, a.workers)
         res = score_filter_off(d)
+        res["overlaps"] = world_overlaps(d / "root")
         (d / "expert_quality.json").write_text(json.dumps(res))
         per_seed[seed] = res
+        ov = res["overlaps"]
+        print(f"seed {seed}: in-world overlaps in {ov['frames']} frames: ego-object {ov['ego_object']}, "
+              f"vehicle-vehicle {ov['vehicle_vehicle']}")
         rows = res["v2"]["rows"]
         t0: dict[str, int] = {}
         for r in rows:
@@ -162,7 +200,8 @@ def main() -> None:
     md = table(per_seed)
     print(f"expert, human filter off, {a.logs} logs x {a.frames} frames per seed\n\n{md}")
     (base / "expert_quality.md").write_text(md + "\n")
-    (base / "expert_quality.json").write_text(json.dumps({str(s): {b: r[b]["means"] for b in r} for s, r in per_seed.items()}))
+    (base / "expert_quality.json").write_text(json.dumps(
+        {str(s): {b: (r[b]["means"] if b in COLUMNS else r[b]) for b in r} for s, r in per_seed.items()}))
     print(f"worlds and scores in {base}")
 
 
