@@ -20,7 +20,7 @@ import numpy as np
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
                       Occupancy, corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
-                      left_turn_first, must_yield, time_to_clear, wander_at)
+                      leader_envelope, left_turn_first, must_yield, time_to_clear, wander_at)
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,9 @@ class ExpertConfig:
     #: limit's ramp-up; a larger one stops the ego at lights it would clear)
     clear_margin_s: float = 0.4
     clear_accel_mps2: float = 1.8
+    #: a vehicle ahead inside that stretch caps the ego's speed, gathering speed at this from its own (a
+    #: queue moving off at green; held at its current speed, the ego judged it could not clear and stopped)
+    lead_accel_mps2: float = 1.0
     plan_horizon_m: float = 160.0
     idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
     stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
@@ -440,7 +443,7 @@ class Ego:
         lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
         v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
         if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
-            v_cap = np.minimum(v_cap, max(lead[1], 1.5))
+            v_cap = np.minimum(v_cap, leader_envelope(p.s[lo:hi] - self.s, lead[1], cfg.lead_accel_mps2))
         # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
         # while braking for the light would otherwise flip back to a stop that is then too late
         v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)

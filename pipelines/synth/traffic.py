@@ -334,6 +334,13 @@ def time_to_cover(distance_m: float, v: float, accel_mps2: float = 1.4, v_max: f
     return (v_max - v) / accel_mps2 + (distance_m - d_acc) / v_max
 
 
+def leader_envelope(dx: np.ndarray, v_lead: float, accel_mps2: float, v_min_mps: float = 1.5) -> np.ndarray:
+    """(n,) speed caps (m/s) that a vehicle ahead sets at distances dx (n,) m from the follower: its speed
+    (at least v_min_mps) gathering `accel_mps2` over the distance, v = sqrt(v_lead^2 + 2 a dx)."""
+    v0 = max(v_lead, v_min_mps)
+    return np.sqrt(v0 * v0 + 2.0 * accel_mps2 * np.maximum(np.asarray(dx, np.float64), 0.0))
+
+
 def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float, decel_mps2: float) -> float:
     """Seconds to drive from x[0] to x[-1] starting at speed v, as fast as the speed caps allow.
 

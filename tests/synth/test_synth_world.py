@@ -32,7 +32,8 @@ from pipelines.synth.traffic import (CORNER_INSET_M, DIVERGE_CLEAR_M, EGO_FRONT_
                                      LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
                                      LanePath, Occupancy, corner_inset, crossing_lefts,
                                      lane_drop_leader, lane_drop_siblings, lane_leader, left_turn_clear_s,
-                                     left_turn_first, must_yield, place_on_walk, time_to_clear, time_to_cover)
+                                     leader_envelope, left_turn_first, must_yield, place_on_walk, time_to_clear,
+                                     time_to_cover)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
                                    SPAWN_STOP_DECEL_MPS2, WorldConfig, LIT_STOP_SETBACK_M, _spawn, _step_pedestrian,
                                    _step_vehicle, crosswalk_approaches, driving_commands, simulate_log, traffic_state)
@@ -875,3 +876,17 @@ def test_a_lane_drop_is_settled_on_the_approach_and_never_both_wait():
         occ.next_fid[0] = a_c
         gap, _ = lane_drop_leader(net, paths[1], merge[1] - d_a - 10.0, length, 1, occ)
         assert (gap == pytest.approx(10.0 - length)) if follows else gap == np.inf
+
+
+def test_a_leader_moving_off_caps_the_clear_time_as_it_gathers_speed():
+    """`leader_envelope`: behind a vehicle moving off at 1.5 m/s and gathering 1 m/s^2, the ego (from a
+    standstill, 1.8 m/s^2) clears 40 m of straight road in the time worked by hand: its own acceleration up
+    to where the envelope is lower (3.6 x = 2.25 + 2 x at x = 1.40625 m), then the envelope's; held at the
+    leader's speed, as the expert used to, it took over three times as long."""
+    assert leader_envelope(np.array([-1.0, 0.0, 4.0]), 0.0, 1.0) == pytest.approx([1.5, 1.5, math.sqrt(10.25)])
+    x = np.arange(0.0, 40.001, 0.05)
+    t = time_to_clear(x, np.minimum(15.0, leader_envelope(x, 1.5, 1.0)), 0.0, 1.8, 2.0)
+    x1 = 2.25 / 1.6
+    by_hand = math.sqrt(2.0 * x1 / 1.8) + (math.sqrt(2.25 + 80.0) - math.sqrt(2.25 + 2.0 * x1)) / 1.0
+    assert t == pytest.approx(by_hand, rel=0.01)
+    assert time_to_clear(x, np.full(len(x), 1.5), 0.0, 1.8, 2.0) > 3.0 * t
