@@ -449,16 +449,21 @@ def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident:
 DIVERGE_CLEAR_M = 6.0
 
 
+def _lanes_ahead(path: LanePath, s: float, horizon_m: float):
+    """(start arc length, fid) of the lanes of `path`, from the one at arc length s on, while they start
+    within horizon_m of s."""
+    k0, _, _ = path.lane_at(s)
+    for k in range(k0, len(path.fids)):
+        if path.starts[k] - s > horizon_m:
+            return
+        yield path.starts[k], path.fids[k]
+
+
 def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
                 horizon_m: float = 60.0) -> tuple[float, float]:
     """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path (inf if none)."""
-    k0, _, _ = path.lane_at(s)
     best_gap, best_v = np.inf, 0.0
-    for k in range(k0, len(path.fids)):
-        start = path.starts[k]
-        if start - s > horizon_m:
-            break
-        fid = path.fids[k]
+    for start, fid in _lanes_ahead(path, s, horizon_m):
         lane = net.lanes[fid]
         cands = list(occ.by_lane.get(fid, ()))
         if lane.kind == "connector":
@@ -511,16 +516,12 @@ def lane_drop_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float,
     """Gap (bumper to bumper m; negative while the other is alongside) and speed of the vehicle to follow at
     the first lane drop ahead on `path` (within `horizon_m`); inf if none. The vehicles bound for the drop's
     other connectors, on them or moving on the lanes before them (`LANE_DROP_WAITING_MPS`), are lined up by
-    their distance to the merge (the exit lane's start), and each follows the ones ahead of it (at a tie, within 1 um, the lower id goes
-    first), so the merge is settled on the approach and, since "ahead" is the same comparison seen from
-    either side, no two vehicles ever wait for each other."""
-    k0, _, _ = path.lane_at(s)
+    their distance to the merge (the exit lane's start), and each follows the ones ahead of it (at a tie,
+    within 1 um, the lower id goes first), so the merge is settled on the approach and, since "ahead" is the
+    same comparison seen from either side, no two vehicles ever wait for each other."""
     best_gap, best_v = np.inf, 0.0
-    for k in range(k0, len(path.fids)):
-        start = path.starts[k]
-        if start - s > horizon_m:
-            break
-        lane = net.lanes[path.fids[k]]
+    for start, fid in _lanes_ahead(path, s, horizon_m):
+        lane = net.lanes[fid]
         if lane.kind != "connector":
             continue
         to_merge = start + lane.length - s
