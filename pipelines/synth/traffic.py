@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -449,7 +450,7 @@ def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident:
 DIVERGE_CLEAR_M = 6.0
 
 
-def _lanes_ahead(path: LanePath, s: float, horizon_m: float):
+def _lanes_ahead(path: LanePath, s: float, horizon_m: float) -> Iterator[tuple[float, int]]:
     """(start arc length, fid) of the lanes of `path`, from the one at arc length s on, while they start
     within horizon_m of s."""
     k0, _, _ = path.lane_at(s)
@@ -461,7 +462,8 @@ def _lanes_ahead(path: LanePath, s: float, horizon_m: float):
 
 def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy,
                 horizon_m: float = 60.0) -> tuple[float, float]:
-    """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path (inf if none)."""
+    """Gap (bumper to bumper, m) and speed of the nearest occupant ahead along a lane path, or of the vehicle
+    to follow at a lane drop ahead (`lane_drop_leader`) where that is nearer (inf if none)."""
     best_gap, best_v = np.inf, 0.0
     for start, fid in _lanes_ahead(path, s, horizon_m):
         lane = net.lanes[fid]
