@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .roads import Lane, RoadNetwork
+from .roads import RoadNetwork
 
 #: Ego (nuPlan Pacifica) footprint relative to the rear axle, metres.
 EGO_FRONT_M = 4.049

@@ -20,13 +20,13 @@ from typing import Iterator
 
 import numpy as np
 
-from pipelines.core.geometry import global_to_local, quaternion_from_yaw, wrap_angle
+from pipelines.core.geometry import global_to_local, quaternion_from_yaw
 from pipelines.scenes.model import CAMERA_NAMES, Annotations, Camera, Frame
 from .camera import FRONT_CAMERAS, INTRINSICS, CameraConfig, camera_extrinsics, render_frame, scene_geometry
 from .expert import Ego, ExpertConfig
 from .lidar import LidarConfig, cast_sweep
 from .roads import NetworkConfig, RoadNetwork
-from .traffic import (EGO_FRONT_M, EGO_HEIGHT_M, EGO_REAR_M, EGO_WIDTH_M, Agent, IDMParams, LanePath,
+from .traffic import (EGO_FRONT_M, EGO_REAR_M, Agent, IDMParams, LanePath,
                       Occupancy, crosswalk_blocked, crosswalk_people, draw_wander, exit_blocked, idm_scalar, lane_leader,
                       left_turn_first, must_yield, place_on_walk, random_lane_walk, time_to_cover)
 
