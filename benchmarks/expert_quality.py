@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipelines.pdm.config import get_config  # noqa: E402
+from pipelines.pdm.metrics import box_corners, polygons_from_corners  # noqa: E402
 from pipelines.pdm.scorer import score_trajectories  # noqa: E402
 from pipelines.pdm.stages import subscore_columns  # noqa: E402
 from pipelines.pdm.store import MetricCacheStore  # noqa: E402
@@ -100,15 +101,6 @@ def score_filter_off(d: Path) -> dict[str, dict]:
     return out
 
 
-def _boxes(b: np.ndarray) -> np.ndarray:
-    """Shapely rectangles (N,) of (N, 7) boxes [x, y, z, length, width, height, yaw]: their ground footprint."""
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    hl, hw = 0.5 * b[:, 3], 0.5 * b[:, 4]
-    corners = np.stack([np.stack([b[:, 0] + c * u * hl - s * v * hw, b[:, 1] + s * u * hl + c * v * hw], -1)
-                        for u, v in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1)  # (N, 4, 2)
-    return shapely.polygons(corners)
-
-
 def world_overlaps(root: Path) -> dict[str, int]:
     """Overlaps in the world itself, read from the written logs: frames in which the ego's box meets an
     object's, and frames in which two vehicles' boxes meet (a collision the simulation let happen)."""
@@ -120,7 +112,7 @@ def world_overlaps(root: Path) -> dict[str, int]:
             ann = frame.annotations
             if ann is None or not len(ann):
                 continue
-            polys = _boxes(ann.boxes)
+            polys = polygons_from_corners(box_corners(ann.boxes[:, [0, 1, 6, 3, 4]]))  # x, y, yaw, l, w
             out["ego_object"] += bool(shapely.intersects(ego, polys).any())
             veh = polys[ann.names == "vehicle"]
             i, j = shapely.STRtree(veh).query(veh, predicate="intersects")

@@ -16,6 +16,7 @@ from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.core.geometry import constant_velocity_poses, local_to_global
 from pipelines.core.manifest import read_manifest
+from pipelines.pdm.metrics import box_corners, polygons_from_corners
 from pipelines.scenes.filters import resolve_split, scene_windows
 from pipelines.scenes.logs import list_logs, read_log
 from pipelines.scenes.maps import load_map
@@ -816,8 +817,7 @@ def test_vehicles_start_able_to_stop_and_apart():
 
 
 def _box(x: float, y: float, yaw: float, size) -> shapely.Polygon:
-    c, s, l, w = math.cos(yaw), math.sin(yaw), 0.5 * size[0], 0.5 * size[1]
-    return shapely.Polygon([(x + c * p - s * q, y + s * p + c * q) for p, q in ((-l, -w), (l, -w), (l, w), (-l, w))])
+    return polygons_from_corners(box_corners(np.array([x, y, yaw, size[0], size[1]])))
 
 
 def test_vehicles_never_overlap(city_sims):
