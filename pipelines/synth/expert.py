@@ -19,8 +19,14 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy, corner_inset, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
-                      leader_envelope, left_turn_first, must_yield, time_to_clear, wander_at)
+                      Occupancy, arrival_times, boxes_overlap, corner_inset, crosswalk_blocked, draw_wander,
+                      exit_blocked, idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield,
+                      predicted_centres, right_exit_traffic, wander_at)
+
+
+#: NAVSIM's TTC moves the ego's box along its heading by its speed times these (s) and compares it with the
+#: other objects that much later
+TTC_OFFSETS_S = (0.3, 0.6, 0.9)
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,14 @@ class ExpertConfig:
     #: frame from zero steering, so a frame taken mid-turn swings about 1 m out to the left, towards the
     #: traffic rounding the corner the other way
     right_turn_inset_m: float = 0.7
+    #: an unlit right turn (a road's corner) waits at its line while, going, it would be projected by NAVSIM's
+    #: TTC onto a car passing the exit the other way (`_right_exit_conflict`): the ego is checked from this far
+    #: before the connector to its end, once it would get there within this horizon, against the car's box
+    #: grown by this; it waits this long at most (from its first yield there: a stream of cars leaves no gap)
+    right_exit_from_m: float = 5.0
+    right_exit_horizon_s: float = 8.0
+    right_exit_margin_m: float = 0.3
+    right_exit_wait_s: float = 4.0
     turn_inset_exit_m: float = 8.0
     #: a road's corner to the left (an unlit left connector) is rounded up to this far right of its centre
     #: line, away from the traffic rounding it the other way (`traffic.corner_inset`)
@@ -120,6 +134,7 @@ class Ego:
         self.offset_base = 0.0
         self.ramps: list[tuple[float, float, float]] = []
         self.committed: set[int] = set()
+        self.right_yield_t0: dict[int, float] = {}  # unlit right connector -> when the ego first yielded there
         self.go_lit: set[int] = set()
         self.maneuver = ""            # "", "lane_change", "overtake" (through the oncoming lane), "nudge"
         self.maneuver_end_s = 0.0
@@ -288,7 +303,6 @@ class Ego:
         self.s, _ = p.project(np.array([self.x, self.y]), self.s)
         k, lane_fid, s_in = p.lane_at(self.s)
         self.lane_fid = lane_fid
-        lane = net.lanes[lane_fid]
         self.ref_heading = p.pose_at(self.s)[2]
         gap, v_lead, lead_i, lead_static = self.corridor_leader(objs)
 
@@ -297,7 +311,6 @@ class Ego:
             self._maybe_change_lane(lane_fid, s_in, k, gap, lead_i, lead_static, objs, occ)
             p = self.path
             k, lane_fid, s_in = p.lane_at(self.s)
-            lane = net.lanes[lane_fid]
             gap, v_lead, lead_i, lead_static = self.corridor_leader(objs)
 
         # --- longitudinal
@@ -437,19 +450,58 @@ class Ego:
     def _junction_clear_s(self, s_end: float, lead: tuple[float, float]) -> float:
         """Seconds (with clear_margin_s) until the ego's rear is 1 m past path arc length s_end (a lit
         connector's end): the approach at the lane's speed, braking into the connector's curve speeds point by
-        point (`traffic.time_to_clear`); `lead` (bumper gap m, speed m/s) inside that stretch sets the pace."""
+        point (`_going_profile`); `lead` (bumper gap m, speed m/s) inside that stretch sets the pace."""
+        _, t, _ = self._going_profile(s_end + EGO_REAR_M + 1.0, lead)
+        return float(t[-1]) + self.cfg.clear_margin_s
+
+    def _going_profile(self, s_to: float, lead: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(arc lengths (n,), times (n,) s, speeds (n,) m/s) of the ego going from where it is to path arc
+        length s_to: the lane's speed and the curve speeds point by point (`traffic.arrival_times`), `lead`
+        (bumper gap m, speed m/s) setting the pace when it is inside that stretch."""
         cfg, p = self.cfg, self.path
-        clear = s_end + EGO_REAR_M + 1.0 - self.s
-        lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
+        lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, s_to)) + 1
         v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
-        if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
+        if lead[0] < s_to - self.s:  # a vehicle ahead inside the junction sets the pace
             v_cap = np.minimum(v_cap, leader_envelope(p.s[lo:hi] - self.s, lead[1], cfg.lead_accel_mps2))
         # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
         # while braking for the light would otherwise flip back to a stop that is then too late
         v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)
         x = np.concatenate([[self.s], p.s[lo:hi]])
-        return time_to_clear(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
-                             cfg.idm.comfort_decel_mps2) + cfg.clear_margin_s
+        t, v = arrival_times(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
+                             cfg.idm.comfort_decel_mps2)
+        return x, t, v
+
+    def _right_exit_conflict(self, ln, start: float, occ: Occupancy, lead: tuple[float, float]) -> bool:
+        """Right turn `ln` (starting at path arc length `start`): True if the ego, going, would be projected
+        by NAVSIM's TTC (its box moved TTC_OFFSETS_S ahead along its heading) onto a vehicle passing its exit
+        the other way (`traffic.right_exit_traffic`, at constant speed along its lanes, 2 m wide, its box grown
+        by right_exit_margin_m) at that later time, from right_exit_from_m before the connector to its end; the
+        ego goes as `_going_profile` has it (`lead`: bumper gap m, speed m/s of the vehicle ahead)."""
+        others = right_exit_traffic(self.net, ln.fid, occ, -1)
+        if not others:
+            return False
+        cfg, p = self.cfg, self.path
+        x, t, v = self._going_profile(start + ln.length, lead)
+        keep = x >= start - cfg.right_exit_from_m
+        if not np.any(keep) or t[keep][0] > cfg.right_exit_horizon_s:
+            return False
+        x, t, v = x[keep], t[keep], v[keep]
+        xy = np.stack([np.interp(x, p.s, p.xy[:, 0]), np.interp(x, p.s, p.xy[:, 1])], -1)
+        h = np.interp(x, p.s, p.heading)
+        u = np.stack([np.cos(h), np.sin(h)], -1)
+        offs = np.asarray(TTC_OFFSETS_S)
+        # (n, o): the ego's projected box centres and the times the other vehicles are compared at
+        ahead = 0.5 * (EGO_FRONT_M - EGO_REAR_M) + v[:, None] * offs[None, :]
+        centre = xy[:, None, :] + ahead[..., None] * u[:, None, :]
+        when = t[:, None] + offs[None, :]
+        grow = cfg.right_exit_margin_m
+        for fids, so, vo, lo in others:
+            oc, oh = predicted_centres(self.net, fids, so, vo, when.ravel())
+            hit = boxes_overlap(centre, h[:, None], EGO_FRONT_M + EGO_REAR_M, EGO_WIDTH_M,
+                                oc.reshape(centre.shape), oh.reshape(when.shape), lo + grow, 2.0 + grow)
+            if np.any(hit):
+                return True
+        return False
 
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
@@ -481,10 +533,25 @@ class Ego:
                 self.committed.add(ln.fid)
                 continue
             box_full = exit_blocked(net, ln.fid, EGO_FRONT_M + EGO_REAR_M, occ, -1)
-            if not ln.lit:
+            if not ln.lit and ln.turn != "right":
                 if box_full:
                     return stop - front, "exit_blocked"
                 self.committed.add(ln.fid)
+                continue
+            if not ln.lit:
+                # an unlit right turn waits, while it can stop comfortably, for a full exit and for the
+                # traffic passing the exit the other way (re-checked every step up to the line)
+                gap = stop - front
+                busy = ("exit_blocked" if box_full else
+                        "yield" if self._right_exit_conflict(ln, start, occ, lead) else "")
+                # a stream of cars round the corner gives no gap: after right_exit_wait_s the ego goes
+                if busy == "yield" and t - self.right_yield_t0.setdefault(ln.fid, t) > cfg.right_exit_wait_s:
+                    busy = ""
+                if busy and self.v ** 2 / (2.0 * max(gap, 0.1)) <= cfg.max_decel_mps2 \
+                        and self._stop_distance() <= gap:
+                    return gap, busy
+                if busy:
+                    self.committed.add(ln.fid)
                 continue
             cross = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase})
             yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1, cfg.left_turn_gap_s)

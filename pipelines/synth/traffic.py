@@ -353,6 +353,12 @@ def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     b_i = min over j >= i of cap_j^2 + 2 d (x_j - x_i) (braking in time for every cap ahead), then
     v(x_i)^2 = min(min over j <= i of b_j + 2 a (x_i - x_j), v^2 + 2 a (x_i - x_0)).
     """
+    return float(arrival_times(x, v_cap, v, accel_mps2, decel_mps2)[0][-1])
+
+
+def arrival_times(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
+                  decel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(times (n,) s, speeds (n,) m/s) at each x of `time_to_clear`'s speed profile (times from x[0])."""
     x, v_cap = np.asarray(x, np.float64), np.maximum(np.asarray(v_cap, np.float64), 1e-3)
     dx = x[:, None] - x[None, :]  # (n, n): x_i - x_j
     back = np.min(np.where(dx <= 0.0, v_cap[None, :] ** 2 - 2.0 * decel_mps2 * dx, np.inf), axis=1)
@@ -360,7 +366,36 @@ def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     speed = np.sqrt(np.minimum(fwd, v * v + 2.0 * accel_mps2 * (x - x[0])))
     # exact for piecewise constant acceleration: each step covered at its mean speed
     mean = 0.5 * (speed[1:] + speed[:-1])
-    return float(np.sum(np.diff(x) / np.maximum(mean, 1e-3)))
+    return np.concatenate([[0.0], np.cumsum(np.diff(x) / np.maximum(mean, 1e-3))]), speed
+
+
+def boxes_overlap(ca: np.ndarray, ha: np.ndarray, la: np.ndarray, wa: np.ndarray,
+                  cb: np.ndarray, hb: np.ndarray, lb: np.ndarray, wb: np.ndarray) -> np.ndarray:
+    """Whether oriented boxes a and b overlap (separating-axis test), broadcast over leading dimensions.
+
+    Args: centres c (..., 2), headings h (...) rad, lengths l and widths w (...) m.
+    Returns: (...) bool.
+    """
+    ua = np.stack([np.cos(ha), np.sin(ha)], -1)
+    ub = np.stack([np.cos(hb), np.sin(hb)], -1)
+    va, vb = ua[..., ::-1] * np.array([-1.0, 1.0]), ub[..., ::-1] * np.array([-1.0, 1.0])
+    d = cb - ca
+    out = True
+    for axis in (ua, va, ub, vb):
+        ra = 0.5 * (la * np.abs(np.sum(axis * ua, -1)) + wa * np.abs(np.sum(axis * va, -1)))
+        rb = 0.5 * (lb * np.abs(np.sum(axis * ub, -1)) + wb * np.abs(np.sum(axis * vb, -1)))
+        out = out & (np.abs(np.sum(axis * d, -1)) <= ra + rb)
+    return out
+
+
+def predicted_centres(net: RoadNetwork, fids: list[int], s0: float, v: float, t: np.ndarray,
+                      horizon_m: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (n, 2), headings (n,)) of a vehicle at arc length s0 on the first of lanes `fids`, driving
+    on along them at constant speed v, at times t (n,) s (held at the end of the lanes, at most horizon_m on)."""
+    path = LanePath(net, fids).arrays()
+    s = np.clip(s0 + v * np.asarray(t, np.float64), 0.0, min(path.length, s0 + horizon_m))
+    xy = np.stack([np.interp(s, path.s, path.xy[:, 0]), np.interp(s, path.s, path.xy[:, 1])], -1)
+    return xy, np.interp(s, path.s, path.heading)
 
 
 def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:
@@ -443,6 +478,31 @@ def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident:
     the line: that vehicle waits."""
     t_left = left_turn_clear_s(net, connector_fid, occ, ident)
     return t_left > 0.0 and t_left + after_s > to_line_m / max(v, 1.0)
+
+
+def right_exit_traffic(net: RoadNetwork, connector_fid: int, occ: Occupancy,
+                       ident: int) -> list[tuple[list[int], float, float, float]]:
+    """The moving vehicles (> 0.5 m/s) that pass the exit of right turn `connector_fid` the other way: on
+    the exit road's lane towards the junction beside the exit lane, or on a connector out of it:
+    [(their lanes on from where they are, arc length within the first, speed m/s, length m)]; [] when
+    no lane runs the other way beside the exit lane (a multi-lane exit).
+
+    In a right turn the ego's heading points across its exit lane into that lane's end and the junction
+    beside it, where NAVSIM's TTC projects it 0.9 s ahead (`Ego._right_exit_conflict`)."""
+    exit_lane = net.lanes[net.lanes[connector_fid].successors[0]]
+    if exit_lane.oncoming_fid is None:
+        return []
+    onc = net.lanes[exit_lane.oncoming_fid]
+    out = []
+    for so, vo, lo, io in occ.by_lane.get(onc.fid, ()):
+        if io != ident and vo > 0.5:
+            nxt = occ.next_fid.get(io)
+            out.append(([onc.fid] + ([nxt, net.lanes[nxt].successors[0]] if nxt is not None else []), so, vo, lo))
+    for cf in onc.successors:
+        for so, vo, lo, io in occ.by_lane.get(cf, ()):
+            if io != ident and vo > 0.5:
+                out.append(([cf, net.lanes[cf].successors[0]], so, vo, lo))
+    return out
 
 
 #: a vehicle that has turned off onto another connector from the same lane is in the way of those behind
