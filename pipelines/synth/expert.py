@@ -9,7 +9,9 @@ towards stop lines of red lights / occupied junctions / occupied crosswalks, and
 (lateral acceleration bound), then acceleration and jerk bounds. It follows a route, obeys lights (only
 enters a lit connector if it can clear it before the light turns red), keeps distance, changes lanes
 to reach its turn or to pass a blocked lane, and overtakes a blocked single lane when the oncoming lane
-is free. Units: metres, seconds, radians; city UTM frame.
+is free. At a road's corner to the right it waits (a while) for the cars rounding it the other way that
+NAVSIM's TTC would project it onto (`Ego._right_exit_conflict`). Units: metres, seconds, radians; city UTM
+frame.
 """
 from __future__ import annotations
 

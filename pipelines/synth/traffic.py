@@ -4,9 +4,11 @@ What it computes: paths made of consecutive lanes and connectors, the Intelligen
 (Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
 occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks into a gap in the
 traffic, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane,
-permissive left turns that yield to oncoming traffic (`must_yield`), and roads' corners rounded right of
-the centre line (`corner_inset`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
-city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
+permissive left turns that yield to oncoming traffic (`must_yield`), roads' corners rounded right of
+the centre line (`corner_inset`), the traffic passing a right turn's exit the other way
+(`right_exit_traffic`) with constant-speed predictions along its lanes (`predicted_centres`), and a
+separating-axis test of oriented boxes (`boxes_overlap`). Vehicles do not change lanes. Units: metres,
+seconds, radians, in the city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
 """
 from __future__ import annotations
 
