@@ -19,11 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipelines.pdm.metrics import box_corners, rectangles_intersect
+
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy, arrival_times, boxes_overlap, corner_inset, crosswalk_blocked, draw_wander,
-                      exit_blocked, idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield,
-                      predicted_centres, right_exit_traffic, wander_at)
+                      Occupancy, arrival_times, corner_inset, crosswalk_blocked, draw_wander, exit_blocked,
+                      idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield, predicted_centres,
+                      right_exit_traffic, wander_at)
 
 
 #: NAVSIM's TTC moves the ego's box along its heading by its speed times these (s) and compares it with the
@@ -488,20 +490,20 @@ class Ego:
         if not np.any(keep) or t[keep][0] > cfg.right_exit_horizon_s:
             return False
         x, t, v = x[keep], t[keep], v[keep]
-        xy = np.stack([np.interp(x, p.s, p.xy[:, 0]), np.interp(x, p.s, p.xy[:, 1])], -1)
-        h = np.interp(x, p.s, p.heading)
-        u = np.stack([np.cos(h), np.sin(h)], -1)
+        xy, h = p.poses_at(x)
         offs = np.asarray(TTC_OFFSETS_S)
-        # (n, o): the ego's projected box centres and the times the other vehicles are compared at
-        ahead = 0.5 * (EGO_FRONT_M - EGO_REAR_M) + v[:, None] * offs[None, :]
-        centre = xy[:, None, :] + ahead[..., None] * u[:, None, :]
-        when = t[:, None] + offs[None, :]
+        # (n * o,): the ego's projected boxes (centred) and the times the other vehicles are compared at
+        ahead = (0.5 * (EGO_FRONT_M - EGO_REAR_M) + v[:, None] * offs[None, :]).ravel()
+        hh = np.repeat(h, len(offs))
+        centre = np.repeat(xy, len(offs), axis=0) + ahead[:, None] * np.stack([np.cos(hh), np.sin(hh)], -1)
+        ego = box_corners(np.column_stack([centre, hh, np.full(len(hh), EGO_FRONT_M + EGO_REAR_M),
+                                           np.full(len(hh), EGO_WIDTH_M)]))
+        when = (t[:, None] + offs[None, :]).ravel()
         grow = cfg.right_exit_margin_m
         for fids, so, vo, lo in others:
-            oc, oh = predicted_centres(self.net, fids, so, vo, when.ravel())
-            hit = boxes_overlap(centre, h[:, None], EGO_FRONT_M + EGO_REAR_M, EGO_WIDTH_M,
-                                oc.reshape(centre.shape), oh.reshape(when.shape), lo + grow, 2.0 + grow)
-            if np.any(hit):
+            oc, oh = predicted_centres(self.net, fids, so, vo, when)
+            other = box_corners(np.column_stack([oc, oh, np.full(len(oh), lo + grow), np.full(len(oh), 2.0 + grow)]))
+            if np.any(rectangles_intersect(ego, other)):
                 return True
         return False
 

@@ -5,10 +5,10 @@ What it computes: paths made of consecutive lanes and connectors, the Intelligen
 occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks into a gap in the
 traffic, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane,
 permissive left turns that yield to oncoming traffic (`must_yield`), roads' corners rounded right of
-the centre line (`corner_inset`), the traffic passing a right turn's exit the other way
-(`right_exit_traffic`) with constant-speed predictions along its lanes (`predicted_centres`), and a
-separating-axis test of oriented boxes (`boxes_overlap`). Vehicles do not change lanes. Units: metres,
-seconds, radians, in the city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
+the centre line (`corner_inset`), and the traffic passing a right turn's exit the other way
+(`right_exit_traffic`) with constant-speed predictions along its lanes (`predicted_centres`). Vehicles do
+not change lanes. Units: metres, seconds, radians, in the city's UTM frame. All randomness comes from the
+caller's `numpy.random.Generator`.
 """
 from __future__ import annotations
 
@@ -148,6 +148,13 @@ class LanePath:
         y = xy[i][1] + t * (xy[i + 1][1] - xy[i][1])
         h = hl[i] + t * (hl[i + 1] - hl[i])
         return x, y, h
+
+    def poses_at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(xy (n, 2), heading (n,)) at arc lengths s (n,) (clamped to the path): `pose_at` for many."""
+        self._pack()
+        s = np.asarray(s, np.float64)
+        xy = np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], -1)
+        return xy, np.interp(s, self.s, self.heading)
 
     def index_at(self, s: float) -> int:
         """Index of the first path point at or after arc length s (clamped)."""
@@ -371,33 +378,12 @@ def arrival_times(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     return np.concatenate([[0.0], np.cumsum(np.diff(x) / np.maximum(mean, 1e-3))]), speed
 
 
-def boxes_overlap(ca: np.ndarray, ha: np.ndarray, la: np.ndarray, wa: np.ndarray,
-                  cb: np.ndarray, hb: np.ndarray, lb: np.ndarray, wb: np.ndarray) -> np.ndarray:
-    """Whether oriented boxes a and b overlap (separating-axis test), broadcast over leading dimensions.
-
-    Args: centres c (..., 2), headings h (...) rad, lengths l and widths w (...) m.
-    Returns: (...) bool.
-    """
-    ua = np.stack([np.cos(ha), np.sin(ha)], -1)
-    ub = np.stack([np.cos(hb), np.sin(hb)], -1)
-    va, vb = ua[..., ::-1] * np.array([-1.0, 1.0]), ub[..., ::-1] * np.array([-1.0, 1.0])
-    d = cb - ca
-    out = True
-    for axis in (ua, va, ub, vb):
-        ra = 0.5 * (la * np.abs(np.sum(axis * ua, -1)) + wa * np.abs(np.sum(axis * va, -1)))
-        rb = 0.5 * (lb * np.abs(np.sum(axis * ub, -1)) + wb * np.abs(np.sum(axis * vb, -1)))
-        out = out & (np.abs(np.sum(axis * d, -1)) <= ra + rb)
-    return out
-
-
 def predicted_centres(net: RoadNetwork, fids: list[int], s0: float, v: float, t: np.ndarray,
                       horizon_m: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
     """(centres (n, 2), headings (n,)) of a vehicle at arc length s0 on the first of lanes `fids`, driving
     on along them at constant speed v, at times t (n,) s (held at the end of the lanes, at most horizon_m on)."""
-    path = LanePath(net, fids).arrays()
-    s = np.clip(s0 + v * np.asarray(t, np.float64), 0.0, min(path.length, s0 + horizon_m))
-    xy = np.stack([np.interp(s, path.s, path.xy[:, 0]), np.interp(s, path.s, path.xy[:, 1])], -1)
-    return xy, np.interp(s, path.s, path.heading)
+    path = LanePath(net, fids)
+    return path.poses_at(np.clip(s0 + v * np.asarray(t, np.float64), 0.0, min(path.length, s0 + horizon_m)))
 
 
 def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:

@@ -365,6 +365,10 @@ def traffic_state(net: RoadNetwork, agents: list[Agent], ego: Ego) -> tuple[Occu
     its connectors, or committed to one: too close to its line to stop)."""
     occ = Occupancy()
     junction_busy: dict[int, set[int]] = {}
+
+    def inside(conn) -> None:  # a vehicle inside lit connector `conn`'s junction, in its phase group
+        junction_busy.setdefault(conn.intersection_fid, set()).add(conn.phase)
+
     for a in agents:
         if a.path is not None and a.active and a.name != "bicycle":
             k, fid, s_in = a.path.lane_at(a.s)
@@ -374,9 +378,9 @@ def traffic_state(net: RoadNetwork, agents: list[Agent], ego: Ego) -> tuple[Occu
                 nxt = net.lanes[a.path.fids[k + 1]]
                 _note_next_turn(occ, a.ident, nxt, a.committed)
                 if nxt.lit and nxt.fid in a.committed:
-                    junction_busy.setdefault(nxt.intersection_fid, set()).add(nxt.phase)
+                    inside(nxt)
             if ln.kind == "connector" and ln.lit:
-                junction_busy.setdefault(ln.intersection_fid, set()).add(ln.phase)
+                inside(ln)
     ek, efid, es_in = ego.path.lane_at(ego.s)
     occ.add(efid, es_in + 0.5 * (EGO_FRONT_M - EGO_REAR_M), ego.v, EGO_FRONT_M + EGO_REAR_M, -1)
     eln = net.lanes[efid]
@@ -386,7 +390,7 @@ def traffic_state(net: RoadNetwork, agents: list[Agent], ego: Ego) -> tuple[Occu
     if eln.kind == "lane" and ek + 1 < len(ego.path.fids):
         _note_next_turn(occ, -1, net.lanes[ego.path.fids[ek + 1]], ego.committed)
     if eln.kind == "connector" and eln.lit:
-        junction_busy.setdefault(eln.intersection_fid, set()).add(eln.phase)
+        inside(eln)
     return occ, junction_busy
 
 

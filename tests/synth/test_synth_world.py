@@ -10,7 +10,6 @@ import pyarrow.parquet as pq
 import pytest
 import shapely
 import yaml
-from hypothesis import assume, given, settings, strategies as st
 from PIL import Image
 
 from pipelines.core.errors import ConfigError
@@ -32,7 +31,7 @@ from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import (CORNER_INSET_M, DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
                                      LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
-                                     LanePath, Occupancy, arrival_times, boxes_overlap, corner_inset,
+                                     LanePath, Occupancy, arrival_times, corner_inset,
                                      crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
                                      predicted_centres, right_exit_traffic, time_to_clear, time_to_cover)
@@ -891,28 +890,6 @@ def test_a_leader_moving_off_caps_the_clear_time_as_it_gathers_speed():
     by_hand = math.sqrt(2.0 * x1 / 1.8) + (math.sqrt(2.25 + 80.0) - math.sqrt(2.25 + 2.0 * x1)) / 1.0
     assert t == pytest.approx(by_hand, rel=0.01)
     assert time_to_clear(x, np.full(len(x), 1.5), 0.0, 1.8, 2.0) > 3.0 * t
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-6.0, 6.0), min_size=4, max_size=4), st.lists(st.floats(-math.pi, math.pi), min_size=2,
-       max_size=2), st.lists(st.floats(0.3, 6.0), min_size=4, max_size=4))
-def test_boxes_overlap_agrees_with_shapely(xy, yaw, dims):
-    """traffic.boxes_overlap (separating axes) says what shapely's polygons say, either way round."""
-    a = (np.array(xy[:2]), yaw[0], dims[0], dims[1])
-    b = (np.array(xy[2:]), yaw[1], dims[2], dims[3])
-    pa, pb = (_box(c[0], c[1], h, (ln, w)) for c, h, ln, w in (a, b))
-    assume(abs(pa.distance(pb)) > 1e-6 or pa.intersection(pb).area > 1e-6)  # not just touching
-    assert bool(boxes_overlap(*a, *b)) == pa.intersects(pb) == bool(boxes_overlap(*b, *a))
-
-
-def test_boxes_overlap_broadcasts_and_hand_cases():
-    """A 4 x 2 box against a unit square moved along x: they overlap up to a gap of 0 (2 + 0.5 = 2.5 m
-    apart); turned 45 degrees the square reaches 0.5 sqrt(2) m out, so 2.7 m apart still overlaps."""
-    x = np.array([2.4, 2.6, 2.7, 2.8])
-    c = np.stack([x, np.zeros(4)], -1)
-    assert boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, c, np.zeros(4), 1.0, 1.0).tolist() == [True, False, False, False]
-    assert boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, c, np.full(4, math.pi / 4), 1.0, 1.0).tolist() == \
-        [True, True, True, False]
 
 
 def test_arrival_times_are_the_clear_time_profile():
