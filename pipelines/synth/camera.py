@@ -4,7 +4,7 @@ What it computes: for each camera of the rig (the 8 nuPlan cameras, 1920 x 1080 
 frame: sky and terrain (banded by elevation, the same for every camera of the level rig), sidewalks,
 carparks, the paved shoulders (lighter), the lanes and intersections (darker), lane markings (white dashed
 lines between lanes of one direction, a yellow centre line -- dashed on two-lane roads, double solid on wider
-ones --, white edge lines, white stop lines at signalised junctions, zebra crosswalks), the frame's objects
+ones; a solid yellow line on each side of a painted median --, white edge lines, white stop lines at signalised junctions, zebra crosswalks), the frame's objects
 as shaded boxes in class colours (a vehicle's front face lighter), and a signal head hung above every lane
 at the far side of each signalised junction, facing the approach, its lamp lit in the state of the lane's
 connectors (red; amber in the last `amber_s` of green; green).
@@ -244,11 +244,14 @@ def _build_scene(net: RoadNetwork, cfg: CameraConfig) -> SceneGeometry:
         add(_rings(net.walkways[f]), SIDEWALK)
     for f in sorted(net.carparks):
         add(_rings(net.carparks[f][0]), CARPARK)
-    shoulder = net.config.shoulder_width_m
+    shoulder, median = net.config.shoulder_width_m, net.config.median_width_m
     for rb in rbs:  # the shoulder strip beside the rightmost lane (paved to the kerb), then the lanes
         last = net.lanes[rb.lane_fids[-1]]
         add([_band(last.xy, last.heading, -0.5 * last.width_m + 0.01, -0.5 * last.width_m - shoulder)], SHOULDER)
         add(_rings(shapely.union_all([net.lanes[f].polygon() for f in rb.lane_fids])), LANE)
+        if median > 0.0:  # its half of a painted median, paved like the lanes
+            first = net.lanes[rb.lane_fids[0]]
+            add([_band(first.xy, first.heading, 0.5 * first.width_m + 0.5 * median, 0.5 * first.width_m - 0.01)], LANE)
     for f in sorted(net.intersections):
         add(_rings(net.intersections[f].polygon), LANE)
     hw = 0.5 * cfg.line_width_m
@@ -258,6 +261,8 @@ def _build_scene(net: RoadNetwork, cfg: CameraConfig) -> SceneGeometry:
             half = 0.5 * ln.width_m
             if i > 0:  # between two lanes of one direction
                 add(_dashes(ln.xy, ln.s, half, hw, cfg.dash_m, cfg.dash_gap_m), WHITE)
+            elif ln.oncoming_fid is not None and median > 0.0:  # a median: a solid yellow line on each side
+                add([_band(ln.xy, ln.heading, half + hw, half - hw)], YELLOW)
             elif ln.oncoming_fid is not None and ln.fid < ln.oncoming_fid:  # the centre line, once per road
                 if len(group) == 1:
                     add(_dashes(ln.xy, ln.s, half, hw, cfg.dash_m, cfg.dash_gap_m), YELLOW)

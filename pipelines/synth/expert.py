@@ -9,9 +9,7 @@ towards stop lines of red lights / occupied junctions / occupied crosswalks, and
 (lateral acceleration bound), then acceleration and jerk bounds. It follows a route, obeys lights (only
 enters a lit connector if it can clear it before the light turns red), keeps distance, changes lanes
 to reach its turn or to pass a blocked lane, and overtakes a blocked single lane when the oncoming lane
-is free. At a road's corner to the right it waits (a while) for the cars rounding it the other way that
-NAVSIM's TTC would project it onto (`Ego._right_exit_conflict`). Units: metres, seconds, radians; city UTM
-frame.
+is free. Units: metres, seconds, radians; city UTM frame.
 """
 from __future__ import annotations
 
@@ -19,18 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.pdm.metrics import box_corners, rectangles_intersect
-
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
                       Occupancy, arrival_times, corner_inset, crosswalk_blocked, draw_wander, exit_blocked,
-                      idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield, predicted_centres,
-                      right_exit_traffic, wander_at)
-
-
-#: NAVSIM's TTC moves the ego's box along its heading by its speed times these (s) and compares it with the
-#: other objects that much later
-TTC_OFFSETS_S = (0.3, 0.6, 0.9)
+                      idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield, wander_at)
 
 
 @dataclass(frozen=True)
@@ -56,14 +46,6 @@ class ExpertConfig:
     #: frame from zero steering, so a frame taken mid-turn swings about 1 m out to the left, towards the
     #: traffic rounding the corner the other way
     right_turn_inset_m: float = 0.7
-    #: an unlit right turn (a road's corner) waits at its line while, going, it would be projected by NAVSIM's
-    #: TTC onto a car passing the exit the other way (`_right_exit_conflict`): the ego is checked from this far
-    #: before the connector to its end, once it would get there within this horizon, against the car's box
-    #: grown by this; it waits this long at most (from its first yield there: a stream of cars leaves no gap)
-    right_exit_from_m: float = 5.0
-    right_exit_horizon_s: float = 8.0
-    right_exit_margin_m: float = 0.3
-    right_exit_wait_s: float = 4.0
     turn_inset_exit_m: float = 8.0
     #: a road's corner to the left (an unlit left connector) is rounded up to this far right of its centre
     #: line, away from the traffic rounding it the other way (`traffic.corner_inset`)
@@ -138,7 +120,6 @@ class Ego:
         self.offset_base = 0.0
         self.ramps: list[tuple[float, float, float]] = []
         self.committed: set[int] = set()
-        self.right_yield_t0: dict[int, float] = {}  # unlit right connector -> when the ego first yielded there
         self.go_lit: set[int] = set()
         self.maneuver = ""            # "", "lane_change", "overtake" (through the oncoming lane), "nudge"
         self.maneuver_end_s = 0.0
@@ -475,38 +456,6 @@ class Ego:
                              cfg.idm.comfort_decel_mps2)
         return x, t, v
 
-    def _right_exit_conflict(self, ln, start: float, occ: Occupancy, lead: tuple[float, float]) -> bool:
-        """Right turn `ln` (starting at path arc length `start`): True if the ego, going, would be projected
-        by NAVSIM's TTC (its box moved TTC_OFFSETS_S ahead along its heading) onto a vehicle passing its exit
-        the other way (`traffic.right_exit_traffic`, at constant speed along its lanes, 2 m wide, its box grown
-        by right_exit_margin_m) at that later time, from right_exit_from_m before the connector to its end; the
-        ego goes as `_going_profile` has it (`lead`: bumper gap m, speed m/s of the vehicle ahead)."""
-        others = right_exit_traffic(self.net, ln.fid, occ, -1)
-        if not others:
-            return False
-        cfg, p = self.cfg, self.path
-        x, t, v = self._going_profile(start + ln.length, lead)
-        keep = x >= start - cfg.right_exit_from_m
-        if not np.any(keep) or t[keep][0] > cfg.right_exit_horizon_s:
-            return False
-        x, t, v = x[keep], t[keep], v[keep]
-        xy, h = p.poses_at(x)
-        offs = np.asarray(TTC_OFFSETS_S)
-        # (n * o,): the ego's projected boxes (centred) and the times the other vehicles are compared at
-        ahead = (0.5 * (EGO_FRONT_M - EGO_REAR_M) + v[:, None] * offs[None, :]).ravel()
-        hh = np.repeat(h, len(offs))
-        centre = np.repeat(xy, len(offs), axis=0) + ahead[:, None] * np.stack([np.cos(hh), np.sin(hh)], -1)
-        ego = box_corners(np.column_stack([centre, hh, np.full(len(hh), EGO_FRONT_M + EGO_REAR_M),
-                                           np.full(len(hh), EGO_WIDTH_M)]))
-        when = (t[:, None] + offs[None, :]).ravel()
-        grow = cfg.right_exit_margin_m
-        for fids, so, vo, lo in others:
-            oc, oh = predicted_centres(self.net, fids, so, vo, when)
-            other = box_corners(np.column_stack([oc, oh, np.full(len(oh), lo + grow), np.full(len(oh), 2.0 + grow)]))
-            if np.any(rectangles_intersect(ego, other)):
-                return True
-        return False
-
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
                   occ: Occupancy, lead: tuple[float, float] = (np.inf, 0.0)) -> tuple[float, str]:
@@ -537,25 +486,10 @@ class Ego:
                 self.committed.add(ln.fid)
                 continue
             box_full = exit_blocked(net, ln.fid, EGO_FRONT_M + EGO_REAR_M, occ, -1)
-            if not ln.lit and ln.turn != "right":
+            if not ln.lit:
                 if box_full:
                     return stop - front, "exit_blocked"
                 self.committed.add(ln.fid)
-                continue
-            if not ln.lit:
-                # an unlit right turn waits, while it can stop comfortably, for a full exit and for the
-                # traffic passing the exit the other way (re-checked every step up to the line)
-                gap = stop - front
-                busy = ("exit_blocked" if box_full else
-                        "yield" if self._right_exit_conflict(ln, start, occ, lead) else "")
-                # a stream of cars round the corner gives no gap: after right_exit_wait_s the ego goes
-                if busy == "yield" and t - self.right_yield_t0.setdefault(ln.fid, t) > cfg.right_exit_wait_s:
-                    busy = ""
-                if busy and self.v ** 2 / (2.0 * max(gap, 0.1)) <= cfg.max_decel_mps2 \
-                        and self._stop_distance() <= gap:
-                    return gap, busy
-                if busy:
-                    self.committed.add(ln.fid)
                 continue
             cross = bool(junction_busy.get(ln.intersection_fid, set()) - {ln.phase})
             yield_left = ln.turn == "left" and must_yield(net, ln.fid, occ, -1, cfg.left_turn_gap_s)
@@ -762,7 +696,7 @@ class Ego:
             return
         # shift only as far as the obstacles need (their left edge + ego half width + clearance), at most
         # to the oncoming lane's centre: a car pulled over onto the shoulder is passed within the own lane
-        w_full = 0.5 * (lane.width_m + onc.width_m)
+        w_full = 0.5 * (lane.width_m + onc.width_m) + self.net.config.median_width_m
         # the largest shift that keeps the ego's centre (1.46 m ahead of the rear axle, so off the reference
         # while the heading turns) in its lane, with room for the wander and NAVSIM's re-simulation
         w_in = 0.5 * lane.width_m - 0.45

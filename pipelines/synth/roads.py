@@ -7,7 +7,8 @@ together, left turns permissive: they yield to oncoming traffic; green, amber, a
 independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
-direction of one road (its polygon covers the lanes and the paved shoulder up to the kerb), lanes are ordered left (index 0, next to the median) to right, a lane connector
+direction of one road (its polygon covers the lanes, the paved shoulder up to the kerb and its half of the
+painted median between the two directions), lanes are ordered left (index 0, next to the median) to right, a lane connector
 joins the end of one lane (its exit lane) to the start of another (its entry lane), baselines run in
 the driving direction, and every fid is unique across all layers of a map.
 
@@ -55,6 +56,11 @@ class NetworkConfig:
     lane_width_jitter_m: float = 0.2
     lanes_per_direction_probs: tuple[float, ...] = (0.35, 0.45, 0.2)
     shoulder_width_m: float = 2.4
+    #: a painted (flush, drivable) median between the two directions of a road, each half in its direction's
+    #: roadblock: NAVSIM's TTC projects the ego 0.9 s straight ahead along its heading, which mid-turn and
+    #: on a bend points across the lane beside the ego's, at the traffic rounding the corner the other way or
+    #: waiting at the crossing road's line; 1.2 m moves that traffic out of the projection's reach
+    median_width_m: float = 1.2
     walkway_width_m: float = 3.0
     #: junction size beyond the widest arm (sets the corner radii; 9.5 m gave gentler turns but long queues)
     junction_margin_m: float = 7.0
@@ -321,7 +327,7 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
     radius = np.full(n_nodes, 0.0)
     arms: dict[int, list[tuple[int, str]]] = {i: [] for i in range(n_nodes)}
     for k, e in enumerate(edge_info):
-        half = e["n"] * e["w"]
+        half = e["n"] * e["w"] + 0.5 * config.median_width_m
         radius[e["a"]] = max(radius[e["a"]], half)
         radius[e["b"]] = max(radius[e["b"]], half)
         arms[e["a"]].append((k, "a"))
@@ -357,12 +363,13 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
         center = resample_polyline(raw, config.sample_spacing_m)
         s, hdg, _ = polyline_frame(center)
         n, w = e["n"], e["w"]
+        mid = 0.5 * config.median_width_m
         speed = speed_for[n]
         rb_f, rb_b = ids("roadblock"), ids("roadblock")
         fwd, bwd = [], []
         for direction, rb, out in (("f", rb_f, fwd), ("b", rb_b, bwd)):
             for i in range(n):
-                off = -(i + 0.5) * w if direction == "f" else (i + 0.5) * w
+                off = -(mid + (i + 0.5) * w) if direction == "f" else mid + (i + 0.5) * w
                 xy = offset_polyline(center, hdg, off)
                 if direction == "b":
                     xy = xy[::-1]
@@ -389,7 +396,13 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
             shoulder = Polygon(np.concatenate([offset_polyline(last.xy, last.heading, -0.5 * last.width_m + 0.05),
                                                offset_polyline(last.xy, last.heading, -0.5 * last.width_m
                                                                - config.shoulder_width_m)[::-1]]))
-            poly = shapely.union_all([lanes[f].polygon() for f in group] + [shoulder.buffer(0)])
+            pieces = [lanes[f].polygon() for f in group] + [shoulder.buffer(0)]
+            if mid > 0.0:  # its half of the median, centre line to its innermost lane
+                first = lanes[group[0]]
+                pieces.append(Polygon(np.concatenate([
+                    offset_polyline(first.xy, first.heading, 0.5 * first.width_m - 0.05),
+                    offset_polyline(first.xy, first.heading, 0.5 * first.width_m + mid)[::-1]])).buffer(0))
+            poly = shapely.union_all(pieces)
             poly = poly.buffer(0.01).buffer(-0.01)
             if poly.geom_type != "Polygon":
                 poly = poly.convex_hull
@@ -400,7 +413,7 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
                                        left_boundary_fid=lb, right_boundary_fid=rbd)
         # kerbs / walkways / shoulders on both sides
         for side in (-1.0, 1.0):
-            kerb_off = side * (n * w + config.shoulder_width_m)
+            kerb_off = side * (mid + n * w + config.shoulder_width_m)
             kerb = offset_polyline(center, hdg, kerb_off)
             kerb_c = kerb[:: 4] if len(kerb) > 8 else kerb
             kerbs.append(np.stack([kerb_c[:-1], kerb_c[1:]], axis=1))
@@ -409,7 +422,7 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
             walk_paths.append(offset_polyline(center, hdg, kerb_off + side * 0.5 * config.walkway_width_m))
             # parking slots on the shoulder, every ~7 m on some stretches
             if rng.random() < 0.5 and s[-1] > 40:
-                park_off = side * (n * w + 0.5 * config.shoulder_width_m + 0.1)
+                park_off = side * (mid + n * w + 0.5 * config.shoulder_width_m + 0.1)
                 s_slots = np.arange(rng.uniform(8, 20), s[-1] - 8, 7.0)
                 take = rng.random(len(s_slots)) < 0.35
                 take &= (s_slots >= config.parking_clear_m) & (s_slots <= s[-1] - config.parking_clear_m)
@@ -435,7 +448,7 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
         if rng.random() < config.crosswalk_probability and s[-1] > 60:
             sc = s[-1] * rng.uniform(0.35, 0.65)
             j = int(np.searchsorted(s, sc))
-            half_road = n * w + config.shoulder_width_m
+            half_road = mid + n * w + config.shoulder_width_m
             c0, h0 = center[j], hdg[j]
             t, nn = _unit(h0), _unit(h0 + np.pi / 2)
             hw = 0.5 * config.crosswalk_width_m

@@ -4,11 +4,9 @@ What it computes: paths made of consecutive lanes and connectors, the Intelligen
 (Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
 occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks into a gap in the
 traffic, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane,
-permissive left turns that yield to oncoming traffic (`must_yield`), roads' corners rounded right of
-the centre line (`corner_inset`), and the traffic passing a right turn's exit the other way
-(`right_exit_traffic`) with constant-speed predictions along its lanes (`predicted_centres`). Vehicles do
-not change lanes. Units: metres, seconds, radians, in the city's UTM frame. All randomness comes from the
-caller's `numpy.random.Generator`.
+permissive left turns that yield to oncoming traffic (`must_yield`) and roads' corners rounded right of
+the centre line (`corner_inset`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
+city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
 """
 from __future__ import annotations
 
@@ -148,13 +146,6 @@ class LanePath:
         y = xy[i][1] + t * (xy[i + 1][1] - xy[i][1])
         h = hl[i] + t * (hl[i + 1] - hl[i])
         return x, y, h
-
-    def poses_at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(xy (n, 2), heading (n,)) at arc lengths s (n,) (clamped to the path): `pose_at` for many."""
-        self._pack()
-        s = np.asarray(s, np.float64)
-        xy = np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], -1)
-        return xy, np.interp(s, self.s, self.heading)
 
     def index_at(self, s: float) -> int:
         """Index of the first path point at or after arc length s (clamped)."""
@@ -378,14 +369,6 @@ def arrival_times(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     return np.concatenate([[0.0], np.cumsum(np.diff(x) / np.maximum(mean, 1e-3))]), speed
 
 
-def predicted_centres(net: RoadNetwork, fids: list[int], s0: float, v: float, t: np.ndarray,
-                      horizon_m: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
-    """(centres (n, 2), headings (n,)) of a vehicle at arc length s0 on the first of lanes `fids`, driving
-    on along them at constant speed v, at times t (n,) s (held at the end of the lanes, at most horizon_m on)."""
-    path = LanePath(net, fids)
-    return path.poses_at(np.clip(s0 + v * np.asarray(t, np.float64), 0.0, min(path.length, s0 + horizon_m)))
-
-
 def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:
     """"Don't block the box": True if the lane after a connector has no room for this vehicle."""
     nxt = net.lanes[connector_fid].successors[0]
@@ -466,31 +449,6 @@ def left_turn_first(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident:
     the line: that vehicle waits."""
     t_left = left_turn_clear_s(net, connector_fid, occ, ident)
     return t_left > 0.0 and t_left + after_s > to_line_m / max(v, 1.0)
-
-
-def right_exit_traffic(net: RoadNetwork, connector_fid: int, occ: Occupancy,
-                       ident: int) -> list[tuple[list[int], float, float, float]]:
-    """The moving vehicles (> 0.5 m/s) that pass the exit of right turn `connector_fid` the other way: on
-    the exit road's lane towards the junction beside the exit lane, or on a connector out of it:
-    [(their lanes on from where they are, arc length within the first, speed m/s, length m)]; [] when
-    no lane runs the other way beside the exit lane (a multi-lane exit).
-
-    In a right turn the ego's heading points across its exit lane into that lane's end and the junction
-    beside it, where NAVSIM's TTC projects it 0.9 s ahead (`Ego._right_exit_conflict`)."""
-    exit_lane = net.lanes[net.lanes[connector_fid].successors[0]]
-    if exit_lane.oncoming_fid is None:
-        return []
-    onc = net.lanes[exit_lane.oncoming_fid]
-    out = []
-    for so, vo, lo, io in occ.by_lane.get(onc.fid, ()):
-        if io != ident and vo > 0.5:
-            nxt = occ.next_fid.get(io)
-            out.append(([onc.fid] + ([nxt, net.lanes[nxt].successors[0]] if nxt is not None else []), so, vo, lo))
-    for cf in onc.successors:
-        for so, vo, lo, io in occ.by_lane.get(cf, ()):
-            if io != ident and vo > 0.5:
-                out.append(([cf, net.lanes[cf].successors[0]], so, vo, lo))
-    return out
 
 
 #: a vehicle that has turned off onto another connector from the same lane is in the way of those behind

@@ -34,7 +34,7 @@ from pipelines.synth.traffic import (CORNER_INSET_M, DIVERGE_CLEAR_M, EGO_FRONT_
                                      LanePath, Occupancy, arrival_times, corner_inset,
                                      crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
-                                     predicted_centres, right_exit_traffic, time_to_clear, time_to_cover)
+                                     time_to_clear, time_to_cover)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
                                    SPAWN_STOP_DECEL_MPS2, WorldConfig, LIT_STOP_SETBACK_M, _spawn, _step_pedestrian,
                                    _step_vehicle, crosswalk_approaches, driving_commands, simulate_log, traffic_state)
@@ -294,6 +294,28 @@ def test_no_parking_near_junctions():
         assert kept < {tuple(np.round(p, 6)) for p in ref.parking_slots}
         assert sorted(net.lanes) == sorted(ref.lanes) and sorted(net.carparks) == sorted(ref.carparks)
         assert all(np.array_equal(net.lanes[f].xy, ref.lanes[f].xy) for f in net.lanes)
+
+
+def test_a_painted_median_parts_the_two_directions_and_stays_drivable():
+    """The two directions' innermost lanes lie their half widths plus `median_width_m` apart (centre to
+    centre, along the whole road), the median between them is drivable (each roadblock covers its half)
+    and no lane covers it, so NAVSIM's multiple-lanes test does not see it; with 0 the lanes touch."""
+    for median in (NetworkConfig().median_width_m, 0.0):
+        cfg = dataclasses.replace(NetworkConfig(), median_width_m=median)
+        assert cfg.median_width_m == median and NetworkConfig().median_width_m == 1.2
+        net = network_for("us-ma-boston", 0, cfg)
+        drivable = drivable_union(net)
+        lane_area = shapely.union_all([ln.polygon() for ln in net.lanes.values() if ln.kind == "lane"])
+        pairs = [(ln, net.lanes[ln.oncoming_fid]) for ln in net.lanes.values()
+                 if ln.kind == "lane" and ln.oncoming_fid is not None and ln.fid < ln.oncoming_fid]
+        assert len(pairs) > 10
+        for a, b in pairs:
+            mid = a.xy[len(a.xy) // 2]
+            d = np.hypot(*(b.xy - mid).T)
+            assert abs(d.min() - (0.5 * (a.width_m + b.width_m) + median)) < 0.02, (d.min(), median)
+            centre = 0.5 * (mid + b.xy[int(np.argmin(d))])  # the road's centre line, between the two
+            assert drivable.contains(shapely.Point(centre))
+            assert abs(lane_area.distance(shapely.Point(centre)) - 0.5 * median) < 0.05
 
 
 def test_world_statistics(city_sims):
@@ -903,81 +925,3 @@ def test_arrival_times_are_the_clear_time_profile():
     free_t, free_v = arrival_times(x[:11], np.full(11, 20.0), 0.0, 1.8, 2.0)
     assert free_v == pytest.approx(np.sqrt(2 * 1.8 * x[:11]))
     assert free_t[-1] == pytest.approx(math.sqrt(2 * 5.0 / 1.8), rel=1e-3)
-
-
-def _unlit_right_turn(net):
-    """An unlit right connector whose exit lane has a lane beside it the other way, with a connector out."""
-    return next((ln, net.lanes[ln.successors[0]], net.lanes[net.lanes[ln.successors[0]].oncoming_fid])
-                for ln in net.lanes.values() if ln.kind == "connector" and ln.turn == "right" and not ln.lit
-                and net.lanes[ln.successors[0]].oncoming_fid is not None
-                and net.lanes[net.lanes[net.lanes[ln.successors[0]].oncoming_fid].successors[0]].kind == "connector"
-                and net.lanes[ln.predecessors[0]].length > 60.0)
-
-
-def test_right_exit_traffic_and_predicted_centres():
-    """traffic.right_exit_traffic lists the moving cars on the exit road's lane the other way (with the
-    connector they are bound for) and on its connectors, not standing ones, the asker or multi-lane exits;
-    predicted_centres moves one along its lanes at constant speed, held at horizon_m."""
-    net = network_for("us-ma-boston", 0, NetworkConfig())
-    conn, exit_lane, onc = _unlit_right_turn(net)
-    nxt = onc.successors[0]
-    occ = Occupancy()
-    occ.add(onc.fid, onc.length - 20.0, 8.0, 4.6, 5)
-    occ.next_fid[5] = nxt
-    occ.add(onc.fid, onc.length - 40.0, 0.0, 4.6, 6)  # standing
-    occ.add(nxt, 3.0, 5.0, 4.6, 7)
-    occ.add(onc.fid, onc.length - 60.0, 8.0, 4.6, -1)  # the asker itself
-    got = right_exit_traffic(net, conn.fid, occ, -1)
-    assert got == [([onc.fid, nxt, net.lanes[nxt].successors[0]], onc.length - 20.0, 8.0, 4.6),
-                   ([nxt, net.lanes[nxt].successors[0]], 3.0, 5.0, 4.6)]
-    multi = next(ln for ln in net.lanes.values() if ln.kind == "connector" and ln.turn == "right"
-                 and net.lanes[ln.successors[0]].oncoming_fid is None)
-    assert right_exit_traffic(net, multi.fid, occ, -1) == []
-    xy, h = predicted_centres(net, [onc.fid], 10.0, 2.0, np.array([0.0, 5.0, 1000.0]), horizon_m=30.0)
-    path = LanePath(net, [onc.fid]).arrays()
-    for s, p, hh in zip((10.0, 20.0, 40.0), xy, h):
-        assert p == pytest.approx(path.pose_at(s)[:2], abs=1e-6) and hh == pytest.approx(path.pose_at(s)[2], abs=1e-6)
-
-
-def test_an_unlit_right_turn_waits_for_a_car_passing_its_exit_the_other_way():
-    """Turning right at an unlit junction (a road's corner), the expert stops at the line for a car that will
-    pass the exit the other way while the ego's TTC projection points there (`Ego._right_exit_conflict`), not
-    for one that is far off or standing; it goes when it is too close to stop comfortably, or once it has
-    waited right_exit_wait_s."""
-    net = network_for("us-ma-boston", 0, NetworkConfig())
-    conn, exit_lane, onc = _unlit_right_turn(net)
-    pred = net.lanes[conn.predecessors[0]]
-
-    def ego_at(to_line_m: float, v: float) -> Ego:
-        ego = Ego(net, pred.fid, 5.0, v, ExpertConfig(), np.random.default_rng(0))
-        ego.path = LanePath(net, [pred.fid, conn.fid, exit_lane.fid]).arrays()
-        ego.plan = list(ego.path.fids)
-        ego.s = pred.length - ExpertConfig().stop_margin_m - to_line_m - EGO_FRONT_M
-        ego.x, ego.y, ego.yaw = ego.path.pose_at(ego.s)
-        ego.committed = set()
-        return ego
-
-    def car(dist_m: float, v: float) -> Occupancy:
-        occ = Occupancy()
-        occ.add(onc.fid, onc.length - dist_m - 2.3, v, 4.6, 5)  # front dist_m short of the lane's end
-        occ.next_fid[5] = onc.successors[0]
-        return occ
-
-    ego = ego_at(20.0, 5.0)
-    # when the ego would sweep the exit: a car 9 m/s that far out (and some distance either side) is in the way
-    t_turn = ego._going_profile(ego.path.starts[1] + conn.length, (np.inf, 0.0))[1][-1]
-    hits = [d for d in np.arange(0.0, 120.0, 2.0)
-            if ego._right_exit_conflict(conn, ego.path.starts[1], car(d, 9.0), (np.inf, 0.0))]
-    assert hits and min(hits) > 0.0 and max(hits) < 9.0 * (t_turn + 1.0) + 10.0
-    assert not ego._right_exit_conflict(conn, ego.path.starts[1], car(120.0, 9.0), (np.inf, 0.0))
-    assert not any(ego._right_exit_conflict(conn, ego.path.starts[1], car(d, 0.0), (np.inf, 0.0)) for d in hits)
-    d = hits[len(hits) // 2]
-    gap, why = ego._stop_gap(0.0, 0, {}, {}, car(d, 9.0))
-    assert why == "yield" and gap == pytest.approx(20.0, abs=0.05) and conn.fid not in ego.committed
-    assert ego_at(20.0, 5.0)._stop_gap(0.0, 0, {}, {}, car(120.0, 9.0)) == (np.inf, "")
-    close = ego_at(1.0, 8.0)  # 8 m/s, 1 m short of the line: cannot stop comfortably, so it goes
-    assert close._stop_gap(0.0, 0, {}, {}, car(d, 9.0))[1] == "" and conn.fid in close.committed
-    # a stream of cars: it waits right_exit_wait_s from its first yield there, then goes
-    wait = ExpertConfig().right_exit_wait_s
-    assert ego._stop_gap(wait - 0.1, 0, {}, {}, car(d, 9.0))[1] == "yield"
-    assert ego._stop_gap(wait + 0.1, 0, {}, {}, car(d, 9.0)) == (np.inf, "")
