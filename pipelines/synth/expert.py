@@ -19,7 +19,7 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy, arrival_times, corner_inset, crosswalk_blocked, draw_wander, exit_blocked,
+                      Occupancy, arrival_times, crosswalk_blocked, draw_wander, exit_blocked,
                       idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield, wander_at)
 
 
@@ -47,9 +47,6 @@ class ExpertConfig:
     #: traffic rounding the corner the other way
     right_turn_inset_m: float = 0.7
     turn_inset_exit_m: float = 8.0
-    #: a road's corner to the left (an unlit left connector) is rounded up to this far right of its centre
-    #: line, away from the traffic rounding it the other way (`traffic.corner_inset`)
-    corner_left_inset_m: float = 0.5
     max_steer_rad: float = 0.6
     max_steer_rate_radps: float = 0.35
     lookahead_min_m: float = 5.0
@@ -214,8 +211,6 @@ class Ego:
         ln = self.net.lanes[fid]
         if ln.kind == "connector" and ln.turn == "right":
             return -cfg.right_turn_inset_m * float(smoothstep5(np.array(2.0 * s_in / ln.length)))
-        if ln.kind == "connector" and ln.turn == "left":  # rounding a corner to the left: keep right of it
-            return corner_inset(ln, s_in, cfg.corner_left_inset_m)[0]
         if k > 0 and s_in < cfg.turn_inset_exit_m:
             prev = self.net.lanes[self.path.fids[k - 1]]
             if prev.kind == "connector" and prev.turn == "right":

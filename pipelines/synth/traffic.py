@@ -4,9 +4,9 @@ What it computes: paths made of consecutive lanes and connectors, the Intelligen
 (Treiber, Hennecke and Helbing 2000) for car-following and for stopping at red lights, crosswalks and
 occupied junctions, and simple pedestrian motion (crossing at mid-block crosswalks into a gap in the
 traffic, walking along sidewalks), bicycles riding slowly on the shoulder beside the rightmost lane,
-permissive left turns that yield to oncoming traffic (`must_yield`) and roads' corners rounded right of
-the centre line (`corner_inset`). Vehicles do not change lanes. Units: metres, seconds, radians, in the
-city's UTM frame. All randomness comes from the caller's `numpy.random.Generator`.
+and permissive left turns that yield to oncoming traffic (`must_yield`). Vehicles do not change lanes.
+Units: metres, seconds, radians, in the city's UTM frame. All randomness comes from the caller's
+`numpy.random.Generator`.
 """
 from __future__ import annotations
 
@@ -176,21 +176,6 @@ class LanePath:
         return float(s), float(np.sign(cross) * np.sqrt(dist2[j]))
 
 
-#: vehicles round a road's corner (an unlit turn connector: two roads meeting at an angle) up to this far
-#: right of the connector's centre line, away from the traffic rounding it the other way a lane over
-CORNER_INSET_M = 0.5
-
-
-def corner_inset(lane, s_in: float, inset_m: float) -> tuple[float, float]:
-    """(lateral offset m, left positive; its slope d offset / ds) at arc length s_in of `lane`: -inset_m
-    sin^2(pi s_in / length) on an unlit turn connector (zero with zero slope at both of its ends), else 0."""
-    if lane.kind != "connector" or lane.lit or lane.turn == "straight" or inset_m == 0.0:
-        return 0.0, 0.0
-    length = max(lane.length, 1e-6)
-    u = min(max(s_in / length, 0.0), 1.0)
-    return -inset_m * math.sin(math.pi * u) ** 2, -inset_m * math.pi / length * math.sin(2.0 * math.pi * u)
-
-
 def random_lane_walk(net: RoadNetwork, start_fid: int, length_m: float, rng: np.random.Generator,
                      avoid: set[int] = frozenset(), avoid_turns: tuple[str, ...] = ()) -> list[int]:
     """A random sequence of lanes/connectors from `start_fid` of at least `length_m` (or until a dead end);
@@ -240,9 +225,8 @@ class Agent:
     wander: tuple[float, ...] | None = None  # path followers: smooth lateral wander (`draw_wander`)
 
     def path_pose(self, s: float) -> tuple[float, float, float]:
-        """(x, y, yaw) at path arc length s, shifted by `lateral_m` plus the wander plus the corner inset
-        (`corner_inset`) to the left of the lane centre; the yaw follows the shifted path (heading + atan of
-        each shift's slope)."""
+        """(x, y, yaw) at path arc length s, shifted by `lateral_m` plus the wander to the left of the lane
+        centre; the yaw follows the shifted path (heading + atan of the wander's slope)."""
         x, y, h = self.path.pose_at(s)
         d = self.lateral_m
         h_out = h
@@ -250,11 +234,6 @@ class Agent:
             dw, slope = wander_at(self.wander, s)
             d += dw
             h_out = h + math.atan(slope)
-        _, fid, s_in = self.path.lane_at(s)
-        di, slope = corner_inset(self.path.net.lanes[fid], s_in, CORNER_INSET_M)
-        if di:
-            d += di
-            h_out += math.atan(slope)
         if d:
             x, y = x - d * math.sin(h), y + d * math.cos(h)
         return x, y, h_out

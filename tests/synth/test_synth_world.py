@@ -29,9 +29,9 @@ from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import (CORNER_INSET_M, DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
+from pipelines.synth.traffic import (DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
                                      LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
-                                     LanePath, Occupancy, arrival_times, corner_inset,
+                                     LanePath, Occupancy, arrival_times,
                                      crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
                                      time_to_clear, time_to_cover)
@@ -517,29 +517,6 @@ def _upstream(net, fid: int, depth: int = 3) -> set[int]:
         todo = [p for t in todo for p in net.lanes[t].predecessors if p not in out]
         out.update(todo)
     return out
-
-
-def test_corners_are_rounded_right_of_the_centre_line():
-    """On a road's corner (an unlit turn connector) vehicles keep right of the centre line, by CORNER_INSET_M
-    at its middle and smoothly (zero offset and slope at both ends); lit junction turns and lanes are untouched."""
-    net = network_for("us-ma-boston", 0, NetworkConfig())
-    corners = [ln for ln in net.lanes.values() if ln.kind == "connector" and not ln.lit and ln.turn != "straight"]
-    others = [ln for ln in net.lanes.values() if ln.lit or ln.kind == "lane"]
-    assert corners and others
-    for ln in corners:
-        for s_in in (0.0, ln.length):
-            assert corner_inset(ln, s_in, CORNER_INSET_M) == pytest.approx((0.0, 0.0), abs=1e-12)
-        mid, slope = corner_inset(ln, 0.5 * ln.length, CORNER_INSET_M)
-        assert mid == pytest.approx(-CORNER_INSET_M) and slope == pytest.approx(0.0, abs=1e-12)
-        d0, d1 = corner_inset(ln, 0.25 * ln.length, 1.0), corner_inset(ln, 0.25 * ln.length + 1e-4, 1.0)
-        assert (d1[0] - d0[0]) / 1e-4 == pytest.approx(d0[1], rel=1e-3)  # the slope is the offset's derivative
-    assert all(corner_inset(ln, 0.5 * ln.length, CORNER_INSET_M) == (0.0, 0.0) for ln in others)
-    ln = corners[0]
-    car = Agent(1, "vehicle", np.array([4.6, 1.9, 1.6]), path=LanePath(net, [ln.fid]))
-    x, y, _ = car.path_pose(0.5 * ln.length)
-    cx, cy, h = car.path.pose_at(0.5 * ln.length)
-    left = -math.sin(h) * (x - cx) + math.cos(h) * (y - cy)
-    assert left == pytest.approx(-CORNER_INSET_M, abs=1e-9)
 
 
 def test_a_started_left_turn_goes_first():
