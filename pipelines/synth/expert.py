@@ -73,6 +73,10 @@ class ExpertConfig:
     #: PDM-Closed's, which stops 1 m behind it: 9 m back, every frame of the wait scored EP 0)
     static_wait_s: float = 6.0
     soft_stop_s: float = 0.8
+    #: people walking towards the ego's part of a crosswalk are waited for if they reach it before the ego
+    #: (at its speed) has crossed, looking this far ahead (s, at least, at most): with only the shortest
+    #: look (`traffic.crosswalk_blocked`'s 2.5 s) a car at 10 m/s saw them 25 m out and braked at -4 m/s^2
+    crosswalk_look_s: tuple[float, float] = (2.5, 6.0)
     #: a pass's shift out is complete when the rear axle is this far short of the obstacle's rear (the front
     #: bumper about 1 m short of it): NAVSIM's TTC projects the ego 0.9 s ahead along its heading, and a
     #: nose still turning out beside the obstacle fails it
@@ -470,7 +474,11 @@ class Ego:
             ln = net.lanes[p.fids[k]]
             for c0, c1, cw in ln.crosswalks:
                 stop = start + c0 - cfg.stop_margin_m
-                if stop > front - 0.5 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy):
+                # people walking towards its part of it are waited for if they get there before the ego,
+                # at its speed, has crossed it
+                reach = (stop - front + cfg.stop_margin_m + (c1 - c0) + EGO_FRONT_M + EGO_REAR_M) / max(self.v, 2.0)
+                look = float(np.clip(reach, *cfg.crosswalk_look_s))
+                if stop > front - 0.5 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy, horizon_s=look):
                     return stop - front, "crosswalk"
             if ln.kind != "connector" or ln.fid in self.committed:
                 continue

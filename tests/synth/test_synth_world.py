@@ -553,6 +553,38 @@ def test_a_started_left_turn_goes_first():
     assert not left_turn_first(net, straight.fid, past, 9, 10.0, 0.0)
 
 
+def test_the_expert_waits_for_people_who_reach_its_part_of_a_crosswalk_before_it_has_crossed():
+    """Someone walking towards the ego's part of a crosswalk stops it if they get there before the ego, at
+    its speed, has crossed (looking `crosswalk_look_s` ahead: at least 2.5 s, at most 6 s), not if they get
+    there later."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    cfg = ExpertConfig()
+    lane = next(ln for ln in net.lanes.values() if ln.kind == "lane" and ln.crosswalks and ln.crosswalks[0][0] > 60.0)
+    c0, c1, cw_fid = lane.crosswalks[0]
+    cw = net.crosswalks[cw_fid]
+    axis = (cw.b - cw.a) / np.linalg.norm(cw.b - cw.a)
+    u_lane = float((lane.xy[int(np.searchsorted(lane.s, c0))] - cw.a) @ axis)
+    edge = 0.5 * lane.width_m + 1.0  # crosswalk_blocked's part of the crossing: the lane's width plus 1 m
+
+    def stop_for(gap_m: float, v: float, reach_s: float) -> str:
+        """Why the ego, gap_m short of its stop point at v, stops for a person reaching its part in reach_s."""
+        ego = Ego(net, lane.fid, 0.0, v, cfg, np.random.default_rng(0))
+        ego.path = LanePath(net, [lane.fid]).arrays()
+        ego.s = c0 - cfg.stop_margin_m - gap_m - EGO_FRONT_M
+        people = {cw_fid: [(u_lane - edge - 1.4 * reach_s, 1.4)]}
+        return ego._stop_gap(0.0, 0, {}, people, Occupancy())[1]
+
+    # at 8 m/s from 30 m the ego crosses in (30 + 1 + width + length) / 8 s: about 5 s
+    crossed = (30.0 + cfg.stop_margin_m + (c1 - c0) + EGO_FRONT_M + EGO_REAR_M) / 8.0
+    assert 4.0 < crossed < 6.0
+    assert stop_for(30.0, 8.0, crossed - 0.5) == "crosswalk"
+    assert stop_for(30.0, 8.0, crossed + 0.5) == ""
+    assert stop_for(30.0, 8.0, 2.0) == "crosswalk"  # within the shortest look, whatever the speed
+    # slow and far: the look is capped at 6 s
+    assert stop_for(20.0, 2.0, cfg.crosswalk_look_s[1] - 0.3) == "crosswalk"
+    assert stop_for(20.0, 2.0, cfg.crosswalk_look_s[1] + 0.3) == ""
+
+
 def test_a_junction_is_committed_to_only_near_its_line():
     """A car that will turn left (or go straight) on green with no conflicting traffic keeps checking until
     it can no longer stop comfortably short of the line, so a car that appears meanwhile is still yielded
