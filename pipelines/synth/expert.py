@@ -38,10 +38,11 @@ class ExpertConfig:
     firm_jerk_mps3: float = 4.0
     #: curve speeds (and the speed at which a junction is crossed): 2-3 m/s^2 is normal human driving
     max_lateral_accel_mps2: float = 2.5
-    #: right turns are taken slower: the traffic rounding the corner the other way passes on the outside,
-    #: where NAVSIM's TTC projects the ego (0.9 s ahead along its heading, so (4 m + 0.9 s v)^2 / 2R out of
-    #: the curve) and where its re-simulation from zero steering swings it
-    right_turn_lateral_accel_mps2: float = 1.4
+    #: right turns are taken a little slower: the traffic rounding the corner the other way passes on the
+    #: outside, where NAVSIM's TTC projects the ego (0.9 s ahead along its heading, so (4 m + 0.9 s v)^2 / 2R
+    #: out of the curve) and where its re-simulation from zero steering swings it (1.4 before the median;
+    #: 2.5 failed TTC at corners again)
+    right_turn_lateral_accel_mps2: float = 2.0
     #: right turns keep this far (at the connector's middle) towards the kerb: NAVSIM re-simulates each
     #: frame from zero steering, so a frame taken mid-turn swings about 1 m out to the left, towards the
     #: traffic rounding the corner the other way
