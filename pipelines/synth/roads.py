@@ -68,9 +68,10 @@ class NetworkConfig:
     #: no parked car within this distance of a road's ends (the junctions), as parking near a junction is
     #: banned in most cities: NAVSIM re-simulates every frame from zero steering, so a frame taken mid-turn
     #: swings wide and back over the next ~25 m, and its TTC projects the ego 0.9 s ahead along its heading
-    #: (about 12 m at the speed it leaves a junction with: at 20 m the parked cars just past a turn still
-    #: failed it; slots are still drawn from 8 m, so the rest of the map is the same as without the rule)
-    parking_clear_m: float = 30.0
+    #: (about 12 m at the speed it leaves a junction with: at 20 m, then 30 m, the parked cars just past a
+    #: turn still failed it; slots are still drawn from 8 m, so the rest of the map is the same as without
+    #: the rule)
+    parking_clear_m: float = 40.0
     crosswalk_probability: float = 0.35
     crosswalk_width_m: float = 4.0
     carpark_probability: float = 0.25
