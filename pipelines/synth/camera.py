@@ -4,10 +4,11 @@ What it computes: for each camera of the rig (the 8 nuPlan cameras, 1920 x 1080 
 frame: sky and terrain (banded by elevation, the same for every camera of the level rig), sidewalks,
 carparks, the paved shoulders (lighter), the lanes and intersections (darker), lane markings (white dashed
 lines between lanes of one direction, a yellow centre line -- dashed on two-lane roads, double solid on wider
-ones; a solid yellow line on each side of a painted median --, white edge lines, white stop lines at signalised junctions, zebra crosswalks), the frame's objects
-as shaded boxes in class colours (a vehicle's front face lighter), and a signal head hung above every lane
-at the far side of each signalised junction, facing the approach, its lamp lit in the state of the lane's
-connectors (red; amber in the last `amber_s` of green; green).
+ones; a solid yellow line on each side of a painted median --, white edge lines, white stop lines at
+signalised junctions, zebra crosswalks), the frame's objects as shaded boxes in class colours (a vehicle's
+front face lighter), and a signal head hung above every lane at the far side of each signalised junction,
+facing the approach, its lamp lit in the state of the lane's connectors (red; amber in the last `amber_s`
+of green; green).
 
 Camera model: NAVSIM's (navsim/visualization/camera.py `_transform_pcs_to_images`, v2 main @ 0a380a9): a
 point p of the ego frame (the merged point cloud's frame, "lidar" = ego in OpenScene) is at camera
