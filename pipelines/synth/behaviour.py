@@ -10,8 +10,7 @@ frame_interval 1, the windows of the synth_* splits), the set of situations that
   follow_lead        a vehicle ahead limits its speed in >= 25 % of the steps while moving
   stop_for_lead      it stands (< 0.3 m/s) behind a vehicle
   stop_red_light     it stands at a red light (or an amber it cannot clear)
-  yield_vehicle      it waits (< 2 m/s) for oncoming traffic (permissive left), cross traffic, a full exit or
-                     a car passing a right-hand corner's exit the other way
+  yield_vehicle      it waits (< 2 m/s) for oncoming traffic (permissive left), cross traffic or a full exit
   yield_pedestrian   it waits (< 2 m/s) for people on a crosswalk or in its path
   start_from_stop    it sets off from a stop (< 0.5 m/s now, > 2 m/s within the 4 s)
   cruise             none of the above

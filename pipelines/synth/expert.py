@@ -19,8 +19,8 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy, arrival_times, crosswalk_blocked, draw_wander, exit_blocked,
-                      idm_accel, lane_leader, leader_envelope, left_turn_first, must_yield, wander_at)
+                      Occupancy, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
+                      leader_envelope, left_turn_first, must_yield, time_to_clear, wander_at)
 
 
 @dataclass(frozen=True)
@@ -435,26 +435,19 @@ class Ego:
     def _junction_clear_s(self, s_end: float, lead: tuple[float, float]) -> float:
         """Seconds (with clear_margin_s) until the ego's rear is 1 m past path arc length s_end (a lit
         connector's end): the approach at the lane's speed, braking into the connector's curve speeds point by
-        point (`_going_profile`); `lead` (bumper gap m, speed m/s) inside that stretch sets the pace."""
-        _, t, _ = self._going_profile(s_end + EGO_REAR_M + 1.0, lead)
-        return float(t[-1]) + self.cfg.clear_margin_s
-
-    def _going_profile(self, s_to: float, lead: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(arc lengths (n,), times (n,) s, speeds (n,) m/s) of the ego going from where it is to path arc
-        length s_to: the lane's speed and the curve speeds point by point (`traffic.arrival_times`), `lead`
-        (bumper gap m, speed m/s) setting the pace when it is inside that stretch."""
+        point (`traffic.time_to_clear`); `lead` (bumper gap m, speed m/s) inside that stretch sets the pace."""
         cfg, p = self.cfg, self.path
-        lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, s_to)) + 1
+        clear = s_end + EGO_REAR_M + 1.0 - self.s
+        lo, hi = int(np.searchsorted(p.s, self.s)), int(np.searchsorted(p.s, self.s + clear)) + 1
         v_cap = np.minimum(self._speed_caps(lo, hi), p.speed[lo:hi])
-        if lead[0] < s_to - self.s:  # a vehicle ahead inside the junction sets the pace
+        if lead[0] < clear:  # a vehicle ahead inside the junction sets the pace
             v_cap = np.minimum(v_cap, leader_envelope(p.s[lo:hi] - self.s, lead[1], cfg.lead_accel_mps2))
         # from the speed the ego keeps once braking has eased off (the jerk limit): a decision to go taken
         # while braking for the light would otherwise flip back to a stop that is then too late
         v_go = self.v - (self.a * self.a / (2.0 * cfg.max_jerk_mps3) if self.a < 0.0 else 0.0)
         x = np.concatenate([[self.s], p.s[lo:hi]])
-        t, v = arrival_times(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
-                             cfg.idm.comfort_decel_mps2)
-        return x, t, v
+        return time_to_clear(x, np.concatenate([v_cap[:1], v_cap]), max(v_go, 0.0), cfg.clear_accel_mps2,
+                             cfg.idm.comfort_decel_mps2) + cfg.clear_margin_s
 
     def _stop_gap(self, t: float, k0: int, junction_busy: dict[int, set[int]],
                   crosswalk_busy: dict[int, list[tuple[float, float]]],
@@ -476,9 +469,9 @@ class Ego:
             for c0, c1, cw in ln.crosswalks:
                 stop = start + c0 - cfg.stop_margin_m
                 # people walking towards its part of it are waited for if they get there before the ego,
-                # at its speed, has crossed it
-                reach = (stop - front + cfg.stop_margin_m + (c1 - c0) + EGO_FRONT_M + EGO_REAR_M) / max(self.v, 2.0)
-                look = float(np.clip(reach, *cfg.crosswalk_look_s))
+                # at its speed, has crossed it (its rear past the far edge)
+                crossed = (start + c1 - front + EGO_FRONT_M + EGO_REAR_M) / max(self.v, 2.0)
+                look = float(np.clip(crossed, *cfg.crosswalk_look_s))
                 if stop > front - 0.5 and crosswalk_blocked(net, ln.fid, cw, crosswalk_busy, horizon_s=look):
                     return stop - front, "crosswalk"
             if ln.kind != "connector" or ln.fid in self.committed:

@@ -332,12 +332,6 @@ def time_to_clear(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     b_i = min over j >= i of cap_j^2 + 2 d (x_j - x_i) (braking in time for every cap ahead), then
     v(x_i)^2 = min(min over j <= i of b_j + 2 a (x_i - x_j), v^2 + 2 a (x_i - x_0)).
     """
-    return float(arrival_times(x, v_cap, v, accel_mps2, decel_mps2)[0][-1])
-
-
-def arrival_times(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
-                  decel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
-    """(times (n,) s, speeds (n,) m/s) at each x of `time_to_clear`'s speed profile (times from x[0])."""
     x, v_cap = np.asarray(x, np.float64), np.maximum(np.asarray(v_cap, np.float64), 1e-3)
     dx = x[:, None] - x[None, :]  # (n, n): x_i - x_j
     back = np.min(np.where(dx <= 0.0, v_cap[None, :] ** 2 - 2.0 * decel_mps2 * dx, np.inf), axis=1)
@@ -345,7 +339,7 @@ def arrival_times(x: np.ndarray, v_cap: np.ndarray, v: float, accel_mps2: float,
     speed = np.sqrt(np.minimum(fwd, v * v + 2.0 * accel_mps2 * (x - x[0])))
     # exact for piecewise constant acceleration: each step covered at its mean speed
     mean = 0.5 * (speed[1:] + speed[:-1])
-    return np.concatenate([[0.0], np.cumsum(np.diff(x) / np.maximum(mean, 1e-3))]), speed
+    return float(np.sum(np.diff(x) / np.maximum(mean, 1e-3)))
 
 
 def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occupancy, ident: int) -> bool:

@@ -31,7 +31,7 @@ from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
 from pipelines.synth.traffic import (DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
                                      LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
-                                     LanePath, Occupancy, arrival_times,
+                                     LanePath, Occupancy,
                                      crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
                                      time_to_clear, time_to_cover)
@@ -921,16 +921,3 @@ def test_a_leader_moving_off_caps_the_clear_time_as_it_gathers_speed():
     by_hand = math.sqrt(2.0 * x1 / 1.8) + (math.sqrt(2.25 + 80.0) - math.sqrt(2.25 + 2.0 * x1)) / 1.0
     assert t == pytest.approx(by_hand, rel=0.01)
     assert time_to_clear(x, np.full(len(x), 1.5), 0.0, 1.8, 2.0) > 3.0 * t
-
-
-def test_arrival_times_are_the_clear_time_profile():
-    """traffic.arrival_times: its last time is time_to_clear's; times rise; speeds keep under the caps and
-    follow v^2 = v0^2 + 2 a x from the start (no cap reached)."""
-    x = np.arange(0.0, 60.001, 0.5)
-    cap = np.where((x > 20.0) & (x < 35.0), 4.0, 12.0)
-    t, v = arrival_times(x, cap, 6.0, 1.8, 2.0)
-    assert t[0] == 0.0 and np.all(np.diff(t) > 0) and t[-1] == pytest.approx(time_to_clear(x, cap, 6.0, 1.8, 2.0))
-    assert np.all(v <= cap + 1e-9) and v[0] == pytest.approx(min(6.0, math.sqrt(16.0 + 2 * 2.0 * 20.0)))
-    free_t, free_v = arrival_times(x[:11], np.full(11, 20.0), 0.0, 1.8, 2.0)
-    assert free_v == pytest.approx(np.sqrt(2 * 1.8 * x[:11]))
-    assert free_t[-1] == pytest.approx(math.sqrt(2 * 5.0 / 1.8), rel=1e-3)
