@@ -353,16 +353,21 @@ def exit_blocked(net: RoadNetwork, connector_fid: int, own_len: float, occ: Occu
 
 def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int, gap_s: float = 5.0) -> bool:
     """Permissive left turn: True while oncoming traffic (in the junction, or reaching its stop line within
-    `gap_s`, or waiting at it to go straight/right) has the right of way over connector `connector_fid`."""
+    `gap_s`, or waiting at it to go straight/right) has the right of way over connector `connector_fid`.
+    Traffic in the junction counts until its rear has passed the conflict (`yield_clear_s`): a car that has
+    crossed the turn's path is going away from it."""
     for fid in net.lanes[connector_fid].yield_to:
         lane = net.lanes[fid]
         for so, vo, lo, io in occ.by_lane.get(fid, ()):
             if io == ident:
                 continue
             if lane.kind == "connector":
-                return True
-            if io in occ.next_fid and net.lanes[occ.next_fid[io]].turn == "left":
-                continue  # opposing left turns pass each other
+                if so - 0.5 * lo < yield_clear_s(net, connector_fid, fid):
+                    return True
+                continue
+            nxt = occ.next_fid.get(io)
+            if nxt is not None and (net.lanes[nxt].turn == "left" or yield_clear_s(net, connector_fid, nxt) < 0.0):
+                continue  # opposing left turns pass each other; a turn into another exit lane never comes close
             dist = lane.length - so - 0.5 * lo
             # waiting at the line (which lit approaches set back LIT_STOP_SETBACK_M) or coming within gap_s
             if dist < 10.0 or (vo > 0.5 and dist < 4.0 + vo * gap_s):
@@ -375,6 +380,21 @@ LEFT_CONFLICT_M = 3.0
 #: traffic that a started left turn crosses reaches its stop line no sooner than this long after the
 #: turner has cleared the conflict (`left_turn_clear_s`)
 LEFT_TURN_AFTER_S = 1.5
+
+
+def yield_clear_s(net: RoadNetwork, left_fid: int, connector_fid: int) -> float:
+    """Arc length along connector `connector_fid` (one that the permissive left turn `left_fid` yields to)
+    past which an occupant's rear is clear of the turn: its centre line's last point within LEFT_CONFLICT_M of
+    the turn's; -inf if they never come that close (a right turn into another lane of the turn's exit road is
+    no conflict; cached per network)."""
+    cache = net.__dict__.setdefault("_yield_clear_s", {})
+    key = (left_fid, connector_fid)
+    if key not in cache:
+        left, ln = net.lanes[left_fid], net.lanes[connector_fid]
+        d = np.linalg.norm(ln.xy[:, None, :] - left.xy[None, :, :], axis=-1).min(axis=1)  # (points of ln,)
+        near = np.nonzero(d < LEFT_CONFLICT_M)[0]
+        cache[key] = float(ln.s[near[-1]]) if len(near) else -np.inf
+    return cache[key]
 
 
 def crossing_lefts(net: RoadNetwork, connector_fid: int) -> tuple[tuple[int, float], ...]:

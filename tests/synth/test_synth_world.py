@@ -34,7 +34,7 @@ from pipelines.synth.traffic import (DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, E
                                      LanePath, Occupancy,
                                      crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
-                                     time_to_clear, time_to_cover)
+                                     time_to_clear, time_to_cover, yield_clear_s)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
                                    SPAWN_STOP_DECEL_MPS2, WorldConfig, LIT_STOP_SETBACK_M, _spawn, _step_pedestrian,
                                    _step_vehicle, crosswalk_approaches, driving_commands, simulate_log, traffic_state)
@@ -783,6 +783,27 @@ def test_a_left_turn_yields_to_oncoming_cars_waiting_at_their_set_back_line():
     assert yields(LIT_STOP_SETBACK_M + 0.5, 0.0)  # waiting at the line: the old rule let the turn go
     assert not yields(20.0, 0.0)
     assert yields(40.0, 10.0) and not yields(60.0, 10.0)  # within 4 m + 5 s at 10 m/s, or not
+
+
+def test_a_left_turn_yields_to_an_oncoming_car_in_the_junction_until_it_has_crossed_the_turn():
+    """A car on an oncoming straight connector holds the permissive left turn while its rear is short of the
+    last point where the two centre lines come within LEFT_CONFLICT_M (`yield_clear_s`), and no longer once it
+    is past it: it is going away from the turn (the old rule held the turn until it had left the junction)."""
+    net = network_for("us-ma-boston", 0, NetworkConfig())
+    left = next(ln for ln in net.lanes.values() if ln.turn == "left" and ln.lit
+                and any(net.lanes[f].turn == "straight" for f in ln.yield_to))
+    onc = net.lanes[next(f for f in left.yield_to if net.lanes[f].turn == "straight")]
+    clear = yield_clear_s(net, left.fid, onc.fid)
+    d = np.linalg.norm(onc.xy[:, None] - left.xy[None], axis=-1).min(axis=1)
+    assert 0.0 < clear < onc.length - 5.0 and d[onc.s <= clear].min() < LEFT_CONFLICT_M <= d[onc.s > clear].min()
+
+    def yields(rear_s: float) -> bool:
+        occ = Occupancy()
+        occ.add(onc.fid, rear_s + 2.3, 8.0, 4.6, 5)
+        return must_yield(net, left.fid, occ, -1)
+
+    assert yields(0.0) and yields(clear - 0.5)
+    assert not yields(clear + 0.5) and not yields(onc.length - 4.0)
 
 
 def test_a_committed_car_keeps_the_junction_busy_before_it_enters():
