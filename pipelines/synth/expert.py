@@ -19,8 +19,8 @@ import numpy as np
 
 from .roads import RoadNetwork
 from .traffic import (EGO_FRONT_M, EGO_REAR_M, EGO_WHEELBASE_M, EGO_WIDTH_M, LEFT_TURN_AFTER_S, IDMParams, LanePath,
-                      Occupancy, crosswalk_blocked, draw_wander, exit_blocked, idm_accel, lane_leader,
-                      leader_envelope, left_turn_first, must_yield, time_to_clear, wander_at)
+                      Occupancy, corner_twin_leader, crosswalk_blocked, draw_wander, exit_blocked, idm_accel,
+                      lane_leader, leader_envelope, left_turn_first, must_yield, time_to_clear, wander_at)
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,10 @@ class ExpertConfig:
     plan_horizon_m: float = 160.0
     idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
     stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
+    #: the car ahead in the next lane over through a two-lane corner (`traffic.corner_twin_leader`) is
+    #: followed this far back: NAVSIM's TTC projects the ego's box 0.9 s straight ahead, across that lane
+    twin_idm: IDMParams = IDMParams(time_gap_s=1.0, min_gap_m=1.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0,
+                                    delta=6.0)
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     #: static obstacles: extra standing gap, so that there is room to steer around them (about 9 m in all)
     static_extra_gap_m: float = 6.0
@@ -307,7 +311,8 @@ class Ego:
         lead_name = str(objs["name"][lead_i]) if lead_i >= 0 else ""
         # the leader along the lane graph: vehicles ahead on the planned lanes and on connectors merging
         # into the same lane (aligned at the merge point), which the corridor sees late or not at all
-        lgap, lv = lane_leader(net, p, self.s + 0.5 * (EGO_FRONT_M - EGO_REAR_M), EGO_FRONT_M + EGO_REAR_M, -1, occ)
+        centre = self.s + 0.5 * (EGO_FRONT_M - EGO_REAR_M)
+        lgap, lv = lane_leader(net, p, centre, EGO_FRONT_M + EGO_REAR_M, -1, occ)
         lead = (gap, v_lead)
         if lgap < np.inf:
             a_lane = float(idm_accel(self.v, v0, lgap, lv, cfg.idm))
@@ -315,6 +320,14 @@ class Ego:
                 lead = (lgap, lv)
             if a_lane < acc:
                 acc, lead_name, gap = a_lane, "vehicle", min(gap, lgap)
+        # through a two-lane corner, the car ahead in the next lane over is not rounded alongside: dropped
+        # back from at the normal deceleration (never an emergency stop; where it does not suffice, the corner
+        # is rounded alongside as before)
+        cgap, cv = corner_twin_leader(net, p, centre, EGO_FRONT_M + EGO_REAR_M, -1, occ)
+        if cgap < np.inf:
+            a_twin = float(idm_accel(self.v, v0, cgap, cv, cfg.twin_idm))
+            if a_twin < acc:
+                acc, lead_name = a_twin, "vehicle"
         why = "free"
         if lead_name and acc < 0.5 * cfg.idm.max_accel_mps2 * (1.0 - (self.v / max(v0, 0.1)) ** 4):
             why = "lead_" + lead_name

@@ -24,15 +24,16 @@ from pipelines.scenes.model import CAMERA_NAMES, KNOWN_NAMES
 from pipelines.scenes.pcd import read_pcd
 from pipelines.synth.behaviour import SITUATIONS, scene_situations, situation_shares
 from pipelines.synth.camera import FRONT_CAMERAS
+import pipelines.synth.expert as expert_mod
 from pipelines.synth.expert import Ego, ExpertConfig
 from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import (DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
+from pipelines.synth.traffic import (CORNER_TWIN_LOOK_M, DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
                                      LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
-                                     LanePath, Occupancy,
-                                     crossing_lefts, lane_drop_leader, lane_drop_siblings, lane_leader,
+                                     LanePath, Occupancy, corner_twin_leader, corner_twins, crossing_lefts,
+                                     lane_drop_leader, lane_drop_siblings, lane_leader,
                                      left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
                                      time_to_clear, time_to_cover, yield_clear_s)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
@@ -804,6 +805,81 @@ def test_a_left_turn_yields_to_an_oncoming_car_in_the_junction_until_it_has_cros
 
     assert yields(0.0) and yields(clear - 0.5)
     assert not yields(clear + 0.5) and not yields(onc.length - 4.0)
+
+
+def test_through_a_two_lane_corner_the_expert_follows_the_car_ahead_in_the_next_lane():
+    """`corner_twin_leader`: on the way into a turn that has a parallel twin (a two-lane road rounding a
+    corner), the vehicles ahead on the twin, on the lane before it bound for it, or just out of it are lined
+    up by their distance to the corner's end (the twin's arc length scaled to the turn's); vehicles behind,
+    bound elsewhere, or with the turn more than CORNER_TWIN_LOOK_M ahead are not followed."""
+    net = network_for("us-nv-las-vegas-strip", 49, NetworkConfig())
+    turn = next(ln for ln in net.lanes.values() if ln.kind == "connector" and corner_twins(net, ln.fid))
+    twin = net.lanes[corner_twins(net, turn.fid)[0]]
+    assert twin.turn == turn.turn and twin.predecessors[0] != turn.predecessors[0]
+    assert net.lanes[twin.successors[0]].group_fid == net.lanes[turn.successors[0]].group_fid
+    assert turn.fid in corner_twins(net, twin.fid)
+    entry = net.lanes[turn.predecessors[0]]
+    path = LanePath(net, [entry.fid, turn.fid, turn.successors[0]])
+    scale = turn.length / twin.length
+    s = entry.length - 10.0  # the ego's centre 10 m before the corner
+    occ = Occupancy()  # halfway round the twin: ahead by 10 m + half the turn
+    occ.add(twin.fid, 0.5 * twin.length, 6.0, 4.6, 7)
+    gap, v = corner_twin_leader(net, path, s, 4.6, -1, occ)
+    assert gap == pytest.approx(10.0 + 0.5 * turn.length - 4.6, abs=1e-6) and v == 6.0
+    occ = Occupancy()  # 30 m back on the lane before the twin, bound for it: behind
+    occ.add(twin.predecessors[0], net.lanes[twin.predecessors[0]].length - 30.0, 6.0, 4.6, 7)
+    occ.next_fid[7] = twin.fid
+    assert corner_twin_leader(net, path, s, 4.6, -1, occ)[0] == np.inf
+    occ = Occupancy()  # alongside on the lane before the twin, bound for it: followed, with a negative gap
+    occ.add(twin.predecessors[0], net.lanes[twin.predecessors[0]].length - 9.0, 6.0, 4.6, 7)
+    occ.next_fid[7] = twin.fid
+    gap, _ = corner_twin_leader(net, path, s, 4.6, -1, occ)
+    assert gap == pytest.approx(1.0 - 4.6, abs=1e-6)  # 1 m ahead at the corner's start
+    occ.next_fid[7] = -1
+    assert corner_twin_leader(net, path, s, 4.6, -1, occ)[0] == np.inf
+    far = entry.length - CORNER_TWIN_LOOK_M - 5.0
+    occ.next_fid[7] = twin.fid
+    assert corner_twin_leader(net, path, far, 4.6, -1, occ)[0] == np.inf
+
+
+def test_the_expert_drops_back_behind_a_car_rounding_a_two_lane_corner_beside_it(monkeypatch):
+    """Approaching a two-lane corner with a car beside it and 1.5 m ahead in the next lane, the expert drops
+    back and rounds the corner behind it (`corner_twin_leader`, `ExpertConfig.twin_idm`); without the rule it
+    rounds the corner alongside or ahead."""
+    net = network_for("us-nv-las-vegas-strip", 49, NetworkConfig())
+    turn = next(ln for ln in net.lanes.values() if ln.kind == "connector" and corner_twins(net, ln.fid)
+                and len(net.lanes[ln.predecessors[0]].successors) == 1 and net.lanes[ln.predecessors[0]].length > 60.0
+                and net.lanes[net.lanes[corner_twins(net, ln.fid)[0]].predecessors[0]].length > 60.0)
+    twin = net.lanes[corner_twins(net, turn.fid)[0]]
+    entry, tentry = net.lanes[turn.predecessors[0]], net.lanes[twin.predecessors[0]]
+
+    def ahead_at_the_corner() -> float:
+        """How far (m, arc length from each corner's start) the car is ahead when the ego's centre enters."""
+        ego = Ego(net, entry.fid, entry.length - 35.0, 6.0, ExpertConfig(), np.random.default_rng(0))
+        car = LanePath(net, [tentry.fid, twin.fid, twin.successors[0]])
+        s_car = tentry.length - 35.0 + 0.5 * (EGO_FRONT_M - EGO_REAR_M) + 1.5
+        corner = ego.path.starts[list(ego.path.fids).index(turn.fid)]
+        for step in range(200):
+            _, fid, s_in = car.lane_at(s_car)
+            occ = Occupancy()
+            occ.add(fid, s_in, 6.0, 4.6, 9)
+            if fid == tentry.fid:
+                occ.next_fid[9] = twin.fid
+            x, y, h = car.pose_at(s_car)
+            objs = {"xy": np.array([[x, y]]), "yaw": np.array([h]), "size": np.array([[4.6, 1.9, 1.6]]),
+                    "vxy": np.array([[6.0 * np.cos(h), 6.0 * np.sin(h)]]), "static": np.zeros(1, bool),
+                    "is_vru": np.zeros(1, bool), "ident": np.array([9]), "name": np.array(["vehicle"], dtype=object)}
+            ego.step(step * 0.1, 0.1, objs, occ, {}, {}, decide=(step % 5 == 0))
+            s_car += 0.6
+            centre = ego.s + 0.5 * (EGO_FRONT_M - EGO_REAR_M)
+            if centre >= corner:
+                return (s_car - tentry.length) * turn.length / twin.length - (centre - corner)
+        raise AssertionError("the ego never reached the corner")
+
+    clear = 0.5 * (EGO_FRONT_M + EGO_REAR_M + 4.6)  # centres this far apart: no overlap along the road
+    assert ahead_at_the_corner() > clear + 1.0
+    monkeypatch.setattr(expert_mod, "corner_twin_leader", lambda *a, **k: (np.inf, 0.0))
+    assert ahead_at_the_corner() < clear
 
 
 def test_a_committed_car_keeps_the_junction_busy_before_it_enters():
