@@ -365,9 +365,8 @@ def must_yield(net: RoadNetwork, connector_fid: int, occ: Occupancy, ident: int,
                 if so - 0.5 * lo < yield_clear_s(net, connector_fid, fid):
                     return True
                 continue
-            nxt = occ.next_fid.get(io)
-            if nxt is not None and (net.lanes[nxt].turn == "left" or yield_clear_s(net, connector_fid, nxt) < 0.0):
-                continue  # opposing left turns pass each other; a turn into another exit lane never comes close
+            if io in occ.next_fid and net.lanes[occ.next_fid[io]].turn == "left":
+                continue  # opposing left turns pass each other
             dist = lane.length - so - 0.5 * lo
             # waiting at the line (which lit approaches set back LIT_STOP_SETBACK_M) or coming within gap_s
             if dist < 10.0 or (vo > 0.5 and dist < 4.0 + vo * gap_s):
@@ -385,15 +384,16 @@ LEFT_TURN_AFTER_S = 1.5
 def yield_clear_s(net: RoadNetwork, left_fid: int, connector_fid: int) -> float:
     """Arc length along connector `connector_fid` (one that the permissive left turn `left_fid` yields to)
     past which an occupant's rear is clear of the turn: its centre line's last point within LEFT_CONFLICT_M of
-    the turn's; -inf if they never come that close (a right turn into another lane of the turn's exit road is
-    no conflict; cached per network)."""
+    the turn's; its length if they never come that close (a right turn into the lane beside the turn's exit
+    lane: both turning at once, NAVSIM's re-simulation of either swings out into the other; cached per
+    network)."""
     cache = net.__dict__.setdefault("_yield_clear_s", {})
     key = (left_fid, connector_fid)
     if key not in cache:
         left, ln = net.lanes[left_fid], net.lanes[connector_fid]
         d = np.linalg.norm(ln.xy[:, None, :] - left.xy[None, :, :], axis=-1).min(axis=1)  # (points of ln,)
         near = np.nonzero(d < LEFT_CONFLICT_M)[0]
-        cache[key] = float(ln.s[near[-1]]) if len(near) else -np.inf
+        cache[key] = float(ln.s[near[-1]]) if len(near) else float(ln.length)
     return cache[key]
 
 
