@@ -249,10 +249,7 @@ def _build_scene(net: RoadNetwork, cfg: CameraConfig) -> SceneGeometry:
     for rb in rbs:  # the shoulder strip beside the rightmost lane (paved to the kerb), then the lanes
         last = net.lanes[rb.lane_fids[-1]]
         add([_band(last.xy, last.heading, -0.5 * last.width_m + 0.01, -0.5 * last.width_m - shoulder)], SHOULDER)
-        add(_rings(shapely.union_all([net.lanes[f].polygon() for f in rb.lane_fids])), LANE)
-        if median > 0.0:  # its half of a painted median, paved like the lanes
-            first = net.lanes[rb.lane_fids[0]]
-            add([_band(first.xy, first.heading, 0.5 * first.width_m + 0.5 * median, 0.5 * first.width_m - 0.01)], LANE)
+        add(_rings(shapely.union_all([net.lanes[f].polygon() for f in rb.lane_fids])), LANE)  # with the median
     for f in sorted(net.intersections):
         add(_rings(net.intersections[f].polygon), LANE)
     hw = 0.5 * cfg.line_width_m

@@ -8,7 +8,8 @@ independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
 direction of one road (its polygon covers the lanes, the paved shoulder up to the kerb and its half of the
-painted median between the two directions), lanes are ordered left (index 0, next to the median) to right, a lane connector
+painted median between the two directions, which the innermost lane's polygon reaches over), lanes are ordered left
+(index 0, next to the median) to right, a lane connector
 joins the end of one lane (its exit lane) to the start of another (its entry lane), baselines run in
 the driving direction, and every fid is unique across all layers of a map.
 
@@ -57,7 +58,7 @@ class NetworkConfig:
     lanes_per_direction_probs: tuple[float, ...] = (0.35, 0.45, 0.2)
     shoulder_width_m: float = 2.4
     #: a painted (flush, drivable) median between the two directions of a road, each half in its direction's
-    #: roadblock: NAVSIM's TTC projects the ego 0.9 s straight ahead along its heading, which mid-turn and
+    #: innermost lane polygon (`Lane.left_extent_m`) and so in its roadblock: NAVSIM's TTC projects the ego 0.9 s straight ahead along its heading, which mid-turn and
     #: on a bend points across the lane beside the ego's, at the traffic rounding the corner the other way or
     #: waiting at the crossing road's line; 1.2 m moves that traffic out of the projection's reach
     median_width_m: float = 1.2
@@ -114,13 +115,18 @@ class Lane:
     right_boundary_fid: int = 0
     crosswalks: list[tuple[float, float, int]] = field(default_factory=list)  # (s_start, s_end, crosswalk fid)
     edge: int = -1                    # road edge index (lanes only)
+    #: the polygon reaches this far (m) past the lane's left edge: the innermost lane's half of a painted
+    #: median, up to the road's centre line (nuPlan's lanes tile their road: the two directions' innermost
+    #: lanes share the centre line as their left boundary, and NAVSIM's scorer counts the ego's centre in no
+    #: route lane as in oncoming traffic)
+    left_extent_m: float = 0.0
 
     @property
     def length(self) -> float:
         return float(self.s[-1])
 
     def polygon(self) -> Polygon:
-        left = offset_polyline(self.xy, self.heading, 0.5 * self.width_m)
+        left = offset_polyline(self.xy, self.heading, 0.5 * self.width_m + self.left_extent_m)
         right = offset_polyline(self.xy, self.heading, -0.5 * self.width_m)
         return Polygon(np.concatenate([left, right[::-1]]))
 
@@ -377,9 +383,10 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
                 ls, lh, lk = polyline_frame(xy)
                 fid = ids("lane")
                 lane = Lane(fid=fid, kind="lane", xy=xy, s=ls, heading=lh, curvature=lk, width_m=w,
-                            speed_limit_mps=speed, group_fid=rb, lane_index=i, edge=k)
+                            speed_limit_mps=speed, group_fid=rb, lane_index=i, edge=k,
+                            left_extent_m=mid if i == 0 else 0.0)
                 lb, rbd = ids("boundary"), ids("boundary")
-                boundaries[lb] = LineString(offset_polyline(xy, lh, 0.5 * w))
+                boundaries[lb] = LineString(offset_polyline(xy, lh, 0.5 * w + lane.left_extent_m))
                 boundaries[rbd] = LineString(offset_polyline(xy, lh, -0.5 * w))
                 lane.left_boundary_fid, lane.right_boundary_fid = lb, rbd
                 lanes[fid] = lane
@@ -392,17 +399,13 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
         lanes[bwd[0]].oncoming_fid = fwd[0]
         for rb, group in ((rb_f, fwd), (rb_b, bwd)):
             # the roadblock (lane group) is the paved road of its direction, kerb to centre line: its lanes
-            # and the shoulder beside the rightmost one (as nuPlan's lane groups reach the road edge)
+            # (the innermost with its half of the median) and the shoulder beside the rightmost one (as
+            # nuPlan's lane groups reach the road edge)
             last = lanes[group[-1]]
             shoulder = Polygon(np.concatenate([offset_polyline(last.xy, last.heading, -0.5 * last.width_m + 0.05),
                                                offset_polyline(last.xy, last.heading, -0.5 * last.width_m
                                                                - config.shoulder_width_m)[::-1]]))
             pieces = [lanes[f].polygon() for f in group] + [shoulder.buffer(0)]
-            if mid > 0.0:  # its half of the median, centre line to its innermost lane
-                first = lanes[group[0]]
-                pieces.append(Polygon(np.concatenate([
-                    offset_polyline(first.xy, first.heading, 0.5 * first.width_m - 0.05),
-                    offset_polyline(first.xy, first.heading, 0.5 * first.width_m + mid)[::-1]])).buffer(0))
             poly = shapely.union_all(pieces)
             poly = poly.buffer(0.01).buffer(-0.01)
             if poly.geom_type != "Polygon":

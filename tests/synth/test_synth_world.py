@@ -299,14 +299,14 @@ def test_no_parking_near_junctions():
 
 def test_a_painted_median_parts_the_two_directions_and_stays_drivable():
     """The two directions' innermost lanes lie their half widths plus `median_width_m` apart (centre to
-    centre, along the whole road), the median between them is drivable (each roadblock covers its half)
-    and no lane covers it, so NAVSIM's multiple-lanes test does not see it; with 0 the lanes touch."""
+    centre, along the whole road), the median between them is drivable and each innermost lane's polygon
+    covers its half, up to the road's centre line (as nuPlan's lanes tile their road; NAVSIM counts the ego's
+    centre in no route lane as in oncoming traffic), its left boundary on that line; with 0 the lanes touch."""
     for median in (NetworkConfig().median_width_m, 0.0):
         cfg = dataclasses.replace(NetworkConfig(), median_width_m=median)
         assert cfg.median_width_m == median and NetworkConfig().median_width_m == 1.2
         net = network_for("us-ma-boston", 0, cfg)
         drivable = drivable_union(net)
-        lane_area = shapely.union_all([ln.polygon() for ln in net.lanes.values() if ln.kind == "lane"])
         pairs = [(ln, net.lanes[ln.oncoming_fid]) for ln in net.lanes.values()
                  if ln.kind == "lane" and ln.oncoming_fid is not None and ln.fid < ln.oncoming_fid]
         assert len(pairs) > 10
@@ -316,7 +316,14 @@ def test_a_painted_median_parts_the_two_directions_and_stays_drivable():
             assert abs(d.min() - (0.5 * (a.width_m + b.width_m) + median)) < 0.02, (d.min(), median)
             centre = 0.5 * (mid + b.xy[int(np.argmin(d))])  # the road's centre line, between the two
             assert drivable.contains(shapely.Point(centre))
-            assert abs(lane_area.distance(shapely.Point(centre)) - 0.5 * median) < 0.05
+            for ln, other in ((a, b), (b, a)):
+                own = ln.polygon()
+                assert own.distance(shapely.Point(centre)) < 0.02 and own.intersection(other.polygon()).area < 0.05
+                near = ln.xy[int(np.argmin(np.hypot(*(ln.xy - centre).T)))]
+                inside = centre + 0.1 * (near - centre) / np.hypot(*(near - centre))  # 0.1 m to ln's side
+                assert own.contains(shapely.Point(inside)) and not other.polygon().contains(shapely.Point(inside))
+                left = net.boundaries[ln.left_boundary_fid]
+                assert left.distance(shapely.Point(centre)) < 0.02
 
 
 def test_world_statistics(city_sims):
