@@ -30,12 +30,12 @@ from pipelines.synth.mapwrite import drivable_union, network_layers
 from pipelines.synth.navsplits import SCORES_NAME, keep_window
 from pipelines.synth.roads import NetworkConfig, build_network
 from pipelines.synth.stage import SynthConfig, generate_world, network_for, log_name
-from pipelines.synth.traffic import (CORNER_TWIN_LOOK_M, DIVERGE_CLEAR_M, EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M,
-                                     LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M, LEFT_TURN_AFTER_S, Agent, IDMParams,
-                                     LanePath, Occupancy, corner_twin_leader, corner_twins, crossing_lefts,
-                                     lane_drop_leader, lane_drop_siblings, lane_leader,
-                                     left_turn_clear_s, leader_envelope, left_turn_first, must_yield, place_on_walk,
-                                     time_to_clear, time_to_cover, yield_clear_s)
+from pipelines.synth.traffic import (CORNER_TWIN_EXIT_M, CORNER_TWIN_LOOK_M, DIVERGE_CLEAR_M, EGO_FRONT_M,
+                                     EGO_REAR_M, EGO_WIDTH_M, LANE_DROP_WAITING_MPS, LEFT_CONFLICT_M,
+                                     LEFT_TURN_AFTER_S, Agent, IDMParams, LanePath, Occupancy, corner_twin_leader,
+                                     corner_twins, crossing_lefts, lane_drop_leader, lane_drop_siblings,
+                                     lane_leader, left_turn_clear_s, leader_envelope, left_turn_first, must_yield,
+                                     place_on_walk, time_to_clear, time_to_cover, yield_clear_s)
 from pipelines.synth.world import (CROSSWALK_LOOKBACK_M, PEDESTRIAN_GAP_MIN_M, PEDESTRIAN_GAP_S,
                                    SPAWN_STOP_DECEL_MPS2, WorldConfig, LIT_STOP_SETBACK_M, _spawn, _step_pedestrian,
                                    _step_vehicle, crosswalk_approaches, driving_commands, simulate_log, traffic_state)
@@ -827,12 +827,16 @@ def test_through_a_two_lane_corner_the_expert_follows_the_car_ahead_in_the_next_
     assert turn.fid in corner_twins(net, twin.fid)
     entry = net.lanes[turn.predecessors[0]]
     path = LanePath(net, [entry.fid, turn.fid, turn.successors[0]])
-    scale = turn.length / twin.length
     s = entry.length - 10.0  # the ego's centre 10 m before the corner
     occ = Occupancy()  # halfway round the twin: ahead by 10 m + half the turn
     occ.add(twin.fid, 0.5 * twin.length, 6.0, 4.6, 7)
     gap, v = corner_twin_leader(net, path, s, 4.6, -1, occ)
     assert gap == pytest.approx(10.0 + 0.5 * turn.length - 4.6, abs=1e-6) and v == 6.0
+    for rear, seen in ((CORNER_TWIN_EXIT_M - 1.0, True), (CORNER_TWIN_EXIT_M + 1.0, False)):  # out of the twin
+        occ = Occupancy()
+        occ.add(twin.successors[0], rear + 2.3, 6.0, 4.6, 7)
+        gap = corner_twin_leader(net, path, s, 4.6, -1, occ)[0]
+        assert gap == (pytest.approx(10.0 + turn.length + rear + 2.3 - 4.6, abs=1e-6) if seen else np.inf)
     occ = Occupancy()  # 30 m back on the lane before the twin, bound for it: behind
     occ.add(twin.predecessors[0], net.lanes[twin.predecessors[0]].length - 30.0, 6.0, 4.6, 7)
     occ.next_fid[7] = twin.fid
