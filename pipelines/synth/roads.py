@@ -8,10 +8,10 @@ independent offsets per junction), mid-block
 crosswalks, walkways and kerbs along the road edges, and carparks beside some roads. The graph follows
 nuPlan's semantics (shared/spec/nuplan-formats.md sections 4 and 8): a roadblock (lane group) is one
 direction of one road (its polygon covers the lanes, the paved shoulder up to the kerb and its half of the
-painted median between the two directions, which the innermost lane's polygon reaches over), lanes are ordered left
-(index 0, next to the median) to right, a lane connector
-joins the end of one lane (its exit lane) to the start of another (its entry lane), baselines run in
-the driving direction, and every fid is unique across all layers of a map.
+painted median between the two directions, which the innermost lane's polygon reaches over), lanes are
+ordered left (index 0, next to the median) to right, a lane connector joins the end of one lane (its exit
+lane) to the start of another (its entry lane), baselines run in the driving direction, and every fid is
+unique across all layers of a map.
 
 Units: metres, radians, seconds; coordinates in the city's UTM frame (origin near real values).
 Everything is deterministic for a `numpy.random.Generator`.
@@ -58,9 +58,10 @@ class NetworkConfig:
     lanes_per_direction_probs: tuple[float, ...] = (0.35, 0.45, 0.2)
     shoulder_width_m: float = 2.4
     #: a painted (flush, drivable) median between the two directions of a road, each half in its direction's
-    #: innermost lane polygon (`Lane.left_extent_m`) and so in its roadblock: NAVSIM's TTC projects the ego 0.9 s straight ahead along its heading, which mid-turn and
-    #: on a bend points across the lane beside the ego's, at the traffic rounding the corner the other way or
-    #: waiting at the crossing road's line; 1.2 m moves that traffic out of the projection's reach
+    #: innermost lane polygon (`Lane.left_extent_m`) and so in its roadblock: NAVSIM's TTC projects the ego
+    #: 0.9 s straight ahead along its heading, which mid-turn and on a bend points across the lane beside the
+    #: ego's, at the traffic rounding the corner the other way or waiting at the crossing road's line; 1.2 m
+    #: moves that traffic out of the projection's reach
     median_width_m: float = 1.2
     walkway_width_m: float = 3.0
     #: junction size beyond the widest arm (sets the corner radii; 9.5 m gave gentler turns but long queues)

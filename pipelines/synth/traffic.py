@@ -508,7 +508,9 @@ def corner_twins(net: RoadNetwork, connector_fid: int) -> tuple[int, ...]:
         if ln.turn in ("left", "right"):
             entry, exit_ = net.lanes[ln.predecessors[0]], net.lanes[ln.successors[0]]
             for lf in net.roadblocks[entry.group_fid].lane_fids:
-                for c in net.lanes[lf].successors if lf != entry.fid else ():
+                if lf == entry.fid:
+                    continue
+                for c in net.lanes[lf].successors:
                     other = net.lanes[c]
                     if other.turn == ln.turn and other.successors[0] != exit_.fid \
                             and net.lanes[other.successors[0]].group_fid == exit_.group_fid:
