@@ -491,71 +491,6 @@ def lane_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, iden
     return (gap, v) if gap < best_gap else (best_gap, best_v)
 
 
-#: a corner with a parallel twin (`corner_twins`) is prepared for from this far before its start (m)
-CORNER_TWIN_LOOK_M = 40.0
-#: a vehicle that has rounded the twin corner is out of the way once this far into its exit lane (m)
-CORNER_TWIN_EXIT_M = 15.0
-
-
-def corner_twins(net: RoadNetwork, connector_fid: int) -> tuple[int, ...]:
-    """The turns parallel to turn connector `connector_fid`: the same turn from another lane of its road into
-    another lane of the same exit road (a two-lane road rounding a corner, a double turn lane); () for a
-    straight connector. Cached per network."""
-    cache = net.__dict__.setdefault("_corner_twins", {})
-    if connector_fid not in cache:
-        ln = net.lanes[connector_fid]
-        out = []
-        if ln.turn in ("left", "right"):
-            entry, exit_ = net.lanes[ln.predecessors[0]], net.lanes[ln.successors[0]]
-            for lf in net.roadblocks[entry.group_fid].lane_fids:
-                if lf == entry.fid:
-                    continue
-                for c in net.lanes[lf].successors:
-                    other = net.lanes[c]
-                    if other.turn == ln.turn and other.successors[0] != exit_.fid \
-                            and net.lanes[other.successors[0]].group_fid == exit_.group_fid:
-                        out.append(c)
-        cache[connector_fid] = tuple(out)
-    return cache[connector_fid]
-
-
-def corner_twin_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy
-                       ) -> tuple[float, float]:
-    """Gap (bumper to bumper m; negative while the other is alongside) and speed of the vehicle ahead in the
-    next lane over through the first turn ahead on `path` that has parallel twins (`corner_twins`), once
-    within CORNER_TWIN_LOOK_M of it; inf if none. The vehicles on a twin, on the lane before it bound for it,
-    or just out of it (CORNER_TWIN_EXIT_M) are lined up by their distance to the corner's end, a twin's arc
-    length scaled to the turn's. Rounding a corner alongside another car is what NAVSIM's re-simulation
-    cannot do: started from zero steering it swings out of the turn, and its TTC projects the box straight
-    ahead across the next lane."""
-    for start, fid in _lanes_ahead(path, s, CORNER_TWIN_LOOK_M):
-        lane = net.lanes[fid]
-        if lane.kind != "connector":
-            continue
-        twins = corner_twins(net, fid)
-        if not twins:
-            return np.inf, 0.0
-        to_end = start + lane.length - s
-        best_gap, best_v = np.inf, 0.0
-        for tw in twins:
-            tl = net.lanes[tw]
-            scale = lane.length / tl.length
-            pre, nxt = tl.predecessors[0], tl.successors[0]
-            cands = [((tl.length - so) * scale, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(tw, ())]
-            cands += [(tl.length * scale + net.lanes[pre].length - so, vo, lo, io)
-                      for so, vo, lo, io in occ.by_lane.get(pre, ()) if occ.next_fid.get(io) == tw]
-            cands += [(-so, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(nxt, ())
-                      if so - 0.5 * lo < CORNER_TWIN_EXIT_M]
-            for other_to_end, vo, lo, io in cands:
-                ahead = to_end - other_to_end
-                if io != ident and ahead > 0.0:
-                    gap = ahead - 0.5 * (own_len + lo)
-                    if gap < best_gap:
-                        best_gap, best_v = gap, vo
-        return best_gap, best_v
-    return np.inf, 0.0
-
-
 #: at a lane drop, a vehicle standing (slower than this, m/s) on the lane before its connector, at its line
 #: or in a queue, is not lined up with the other lane's: cars wait side by side and settle the order once
 #: they move
@@ -606,3 +541,70 @@ def lane_drop_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float,
                         best_gap, best_v = gap, vo
         break  # the first connector ahead only
     return best_gap, best_v
+
+
+#: a corner with a parallel twin (`corner_twins`) is prepared for from this far before its start (m)
+CORNER_TWIN_LOOK_M = 40.0
+#: a vehicle that has rounded the twin corner is out of the way once this far into its exit lane (m)
+CORNER_TWIN_EXIT_M = 15.0
+
+
+def corner_twins(net: RoadNetwork, connector_fid: int) -> tuple[int, ...]:
+    """The turns parallel to turn connector `connector_fid`: the same turn from another lane of its road into
+    another lane of the same exit road (a two-lane road rounding a corner, a double turn lane); () for a
+    straight connector. Cached per network."""
+    cache = net.__dict__.setdefault("_corner_twins", {})
+    if connector_fid not in cache:
+        ln = net.lanes[connector_fid]
+        out = []
+        if ln.turn in ("left", "right"):
+            entry, exit_ = net.lanes[ln.predecessors[0]], net.lanes[ln.successors[0]]
+            for lf in net.roadblocks[entry.group_fid].lane_fids:
+                if lf == entry.fid:
+                    continue
+                for c in net.lanes[lf].successors:
+                    other = net.lanes[c]
+                    if other.turn == ln.turn and other.successors[0] != exit_.fid \
+                            and net.lanes[other.successors[0]].group_fid == exit_.group_fid:
+                        out.append(c)
+        cache[connector_fid] = tuple(out)
+    return cache[connector_fid]
+
+
+def corner_twin_leader(net: RoadNetwork, path: LanePath, s: float, own_len: float, ident: int, occ: Occupancy
+                       ) -> tuple[float, float]:
+    """Gap (bumper to bumper m; negative while the other is alongside) and speed of the vehicle ahead in the
+    next lane over through the first turn ahead on `path` that has parallel twins (`corner_twins`), once
+    within CORNER_TWIN_LOOK_M of it; inf if none. The vehicles on a twin, moving on the lane before it bound
+    for it (`LANE_DROP_WAITING_MPS`: cars waiting at a red light side by side pull up to their lines and settle
+    the order once they move), or just out of it (CORNER_TWIN_EXIT_M) are lined up by their distance to the
+    corner's end, a twin's arc length scaled to the turn's. Rounding a corner alongside another car is what NAVSIM's re-simulation
+    cannot do: started from zero steering it swings out of the turn, and its TTC projects the box straight
+    ahead across the next lane."""
+    for start, fid in _lanes_ahead(path, s, CORNER_TWIN_LOOK_M):
+        lane = net.lanes[fid]
+        if lane.kind != "connector":
+            continue
+        twins = corner_twins(net, fid)
+        if not twins:
+            return np.inf, 0.0
+        to_end = start + lane.length - s
+        best_gap, best_v = np.inf, 0.0
+        for tw in twins:
+            tl = net.lanes[tw]
+            scale = lane.length / tl.length
+            pre, nxt = tl.predecessors[0], tl.successors[0]
+            cands = [((tl.length - so) * scale, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(tw, ())]
+            cands += [(tl.length * scale + net.lanes[pre].length - so, vo, lo, io)
+                      for so, vo, lo, io in occ.by_lane.get(pre, ())
+                      if occ.next_fid.get(io) == tw and vo >= LANE_DROP_WAITING_MPS]
+            cands += [(-so, vo, lo, io) for so, vo, lo, io in occ.by_lane.get(nxt, ())
+                      if so - 0.5 * lo < CORNER_TWIN_EXIT_M]
+            for other_to_end, vo, lo, io in cands:
+                ahead = to_end - other_to_end
+                if io != ident and ahead > 0.0:
+                    gap = ahead - 0.5 * (own_len + lo)
+                    if gap < best_gap:
+                        best_gap, best_v = gap, vo
+        return best_gap, best_v
+    return np.inf, 0.0

@@ -818,7 +818,8 @@ def test_through_a_two_lane_corner_the_expert_follows_the_car_ahead_in_the_next_
     """`corner_twin_leader`: on the way into a turn that has a parallel twin (a two-lane road rounding a
     corner), the vehicles ahead on the twin, on the lane before it bound for it, or just out of it are lined
     up by their distance to the corner's end (the twin's arc length scaled to the turn's); vehicles behind,
-    bound elsewhere, or with the turn more than CORNER_TWIN_LOOK_M ahead are not followed."""
+    bound elsewhere, standing before the twin, or with the turn more than CORNER_TWIN_LOOK_M ahead are not
+    followed."""
     net = network_for("us-nv-las-vegas-strip", 49, NetworkConfig())
     turn = next(ln for ln in net.lanes.values() if ln.kind == "connector" and corner_twins(net, ln.fid))
     twin = net.lanes[corner_twins(net, turn.fid)[0]]
@@ -851,6 +852,10 @@ def test_through_a_two_lane_corner_the_expert_follows_the_car_ahead_in_the_next_
     far = entry.length - CORNER_TWIN_LOOK_M - 5.0
     occ.next_fid[7] = twin.fid
     assert corner_twin_leader(net, path, far, 4.6, -1, occ)[0] == np.inf
+    occ = Occupancy()  # standing there (at a red light, say): the order is settled once it moves
+    occ.add(twin.predecessors[0], net.lanes[twin.predecessors[0]].length - 9.0, 0.5, 4.6, 7)
+    occ.next_fid[7] = twin.fid
+    assert corner_twin_leader(net, path, s, 4.6, -1, occ)[0] == np.inf
 
 
 def test_the_expert_drops_back_behind_a_car_rounding_a_two_lane_corner_beside_it(monkeypatch):
