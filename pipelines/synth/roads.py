@@ -406,8 +406,7 @@ def build_network(location: str, config: NetworkConfig, rng: np.random.Generator
             shoulder = Polygon(np.concatenate([offset_polyline(last.xy, last.heading, -0.5 * last.width_m + 0.05),
                                                offset_polyline(last.xy, last.heading, -0.5 * last.width_m
                                                                - config.shoulder_width_m)[::-1]]))
-            pieces = [lanes[f].polygon() for f in group] + [shoulder.buffer(0)]
-            poly = shapely.union_all(pieces)
+            poly = shapely.union_all([lanes[f].polygon() for f in group] + [shoulder.buffer(0)])
             poly = poly.buffer(0.01).buffer(-0.01)
             if poly.geom_type != "Polygon":
                 poly = poly.convex_hull

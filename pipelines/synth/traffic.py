@@ -381,6 +381,15 @@ LEFT_CONFLICT_M = 3.0
 LEFT_TURN_AFTER_S = 1.5
 
 
+def _last_near_s(a, b) -> float | None:
+    """Arc length along lane `a` of its centre line's last point within LEFT_CONFLICT_M of lane `b`'s, None
+    if they never come that close (a permissive left turn and a connector it yields to: where the conflict
+    ends along either)."""
+    d = np.linalg.norm(a.xy[:, None, :] - b.xy[None, :, :], axis=-1).min(axis=1)  # (points of a,)
+    near = np.nonzero(d < LEFT_CONFLICT_M)[0]
+    return float(a.s[near[-1]]) if len(near) else None
+
+
 def yield_clear_s(net: RoadNetwork, left_fid: int, connector_fid: int) -> float:
     """Arc length along connector `connector_fid` (one that the permissive left turn `left_fid` yields to)
     past which an occupant's rear is clear of the turn: its centre line's last point within LEFT_CONFLICT_M of
@@ -390,10 +399,9 @@ def yield_clear_s(net: RoadNetwork, left_fid: int, connector_fid: int) -> float:
     cache = net.__dict__.setdefault("_yield_clear_s", {})
     key = (left_fid, connector_fid)
     if key not in cache:
-        left, ln = net.lanes[left_fid], net.lanes[connector_fid]
-        d = np.linalg.norm(ln.xy[:, None, :] - left.xy[None, :, :], axis=-1).min(axis=1)  # (points of ln,)
-        near = np.nonzero(d < LEFT_CONFLICT_M)[0]
-        cache[key] = float(ln.s[near[-1]]) if len(near) else float(ln.length)
+        ln = net.lanes[connector_fid]
+        s_end = _last_near_s(ln, net.lanes[left_fid])
+        cache[key] = float(ln.length) if s_end is None else s_end
     return cache[key]
 
 
@@ -409,10 +417,9 @@ def crossing_lefts(net: RoadNetwork, connector_fid: int) -> tuple[tuple[int, flo
         for lf, left in net.lanes.items():
             if left.turn != "left" or connector_fid not in left.yield_to:
                 continue
-            d = np.linalg.norm(left.xy[:, None, :] - ln.xy[None, :, :], axis=-1).min(axis=1)  # (points of left,)
-            near = np.nonzero(d < LEFT_CONFLICT_M)[0]
-            if len(near):
-                out.append((lf, float(left.s[near[-1]])))
+            s_end = _last_near_s(left, ln)
+            if s_end is not None:
+                out.append((lf, s_end))
         cache[connector_fid] = tuple(out)
     return cache[connector_fid]
 
@@ -578,9 +585,9 @@ def corner_twin_leader(net: RoadNetwork, path: LanePath, s: float, own_len: floa
     within CORNER_TWIN_LOOK_M of it; inf if none. The vehicles on a twin, moving on the lane before it bound
     for it (`LANE_DROP_WAITING_MPS`: cars waiting at a red light side by side pull up to their lines and settle
     the order once they move), or just out of it (CORNER_TWIN_EXIT_M) are lined up by their distance to the
-    corner's end, a twin's arc length scaled to the turn's. Rounding a corner alongside another car is what NAVSIM's re-simulation
-    cannot do: started from zero steering it swings out of the turn, and its TTC projects the box straight
-    ahead across the next lane."""
+    corner's end, a twin's arc length scaled to the turn's. Rounding a corner alongside another car is what
+    NAVSIM's re-simulation cannot do: started from zero steering it swings out of the turn, and its TTC
+    projects the box straight ahead across the next lane."""
     for start, fid in _lanes_ahead(path, s, CORNER_TWIN_LOOK_M):
         lane = net.lanes[fid]
         if lane.kind != "connector":
