@@ -5,9 +5,10 @@ the expert trajectories (`cddrive extract`), builds the metric caches through `c
 re-scores every scene with the human penalty filter OFF (the expert is the human here, so the filter
 would hide its failures) and, for v2, the two-frame extended comfort chained over consecutive frames of
 each log (the simulated plan of the frame 0.5 s earlier). Prints the mean sub-scores per seed and over all
-seeds pooled (every scene counts once), the failing frames per sub-score and the overlaps in the world
+seeds pooled (every scene counts once), the failing frames per sub-score, the overlaps in the world
 itself (frames in which the ego's box meets an object's, or two vehicles' boxes meet, read from the written
-logs), and writes the table as expert_quality.md / .json under --out. This is a measurement, not a test.
+logs) and where v1 EP is lost (by what limited the expert's speed, `ep_loss_by_reason`), and writes the
+tables as expert_quality.md / .json under --out. This is a measurement, not a test.
 Real human driving on navtest scores about 0.95 PDMS (v1): NC 1.0, DAC 1.0, EP 0.875, TTC 1.0, C 0.999.
 
 Usage: python benchmarks/expert_quality.py [--logs 24] [--frames 40] [--seeds 3 4 5] [--workers 2] [--out DIR]
@@ -101,6 +102,35 @@ def score_filter_off(d: Path) -> dict[str, dict]:
     return out
 
 
+def ep_loss_by_reason(d: Path, rows: list[dict], logs: int, frames: int, seed: int) -> dict[str, float]:
+    """Where v1 EP is lost: each scene's 1 - EP split over what limited the expert's speed in the scene's 4 s
+    future (the share of its 10 Hz steps per `Ego.why` reason: "free", "curve", "lead_<class>", "red",
+    "amber", "yield", "junction_busy", "crosswalk", ...), summed over scenes and divided by their number (the
+    values add up to 1 - mean EP). The logs are re-simulated (a world is a pure function of its config); the
+    re-simulated ego must match the written one."""
+    from pipelines.synth.stage import SynthConfig, city_of, log_name, network_for
+    from pipelines.synth.world import simulate_log
+
+    cfg = SynthConfig(logs=logs, frames_per_log=frames, seed=seed, lidar=False, cameras="none",
+                      test_fraction=0.0, nav_splits=False)
+    loss = {r["token"]: 1.0 - r["ego_progress"] for r in rows}
+    out: dict[str, float] = {}
+    for li in range(logs):
+        log = read_log(d / "root" / "navsim_logs" / "synth" / f"{log_name(li, frames)}.pkl")
+        net = network_for(city_of(li, cfg.maps), cfg.seed, cfg.network)
+        sim = simulate_log(net, cfg.world_config(), np.random.default_rng([cfg.seed, li]))
+        written = np.stack([f.ego_translation[:2] for f in log.frames])
+        if not np.allclose(sim.ego[sim.frame_steps, :2], written, atol=1e-6):
+            raise SystemExit(f"log {li}: the re-simulated ego differs from the written one (config mismatch)")
+        for f, frame in enumerate(log.frames):
+            if frame.token not in loss:
+                continue
+            steps = sim.reasons[sim.frame_steps[f]:sim.frame_steps[f] + 40]
+            for why in set(steps):
+                out[why] = out.get(why, 0.0) + loss[frame.token] * steps.count(why) / len(steps)
+    return {k: v / max(len(rows), 1) for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
+
+
 def world_overlaps(root: Path) -> dict[str, int]:
     """Overlaps in the world itself, read from the written logs: frames in which the ego's box meets an
     object's, and frames in which two vehicles' boxes meet (a collision the simulation let happen)."""
@@ -154,6 +184,16 @@ def table(per_seed: dict[int, dict]) -> str:
             lines.append(f"| {b} | {seed} | {len(rows)} | " + " | ".join(f"{_mean(rows, c):.3f}" for c in cols) + " |")
         lines.append(f"| {b} | all | {len(pooled)} | " + " | ".join(f"**{_mean(pooled, c):.3f}**" for c in cols) + " |")
         lines.append("")
+    n = {seed: len(res["v1"]["rows"]) for seed, res in per_seed.items()}
+    reasons: dict[str, float] = {}
+    for seed, res in per_seed.items():
+        for k, v in res["ep_loss"].items():
+            reasons[k] = reasons.get(k, 0.0) + v * n[seed] / sum(n.values())
+    total = sum(reasons.values())
+    lines += ["v1 EP lost per scene by what limited the expert's speed in the scene's 4 s future (pooled; the "
+              f"column adds up to 1 - EP = {total:.3f})", "", "| reason | EP lost | share |", "|---|---|---|"]
+    lines += [f"| {k} | {v:.4f} | {v / max(total, 1e-12):.0%} |"
+              for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])]
     return "\n".join(lines)
 
 
@@ -174,6 +214,7 @@ def main() -> None:
         build(d, a.logs, a.frames, seed, a.workers)
         res = score_filter_off(d)
         res["overlaps"] = world_overlaps(d / "root")
+        res["ep_loss"] = ep_loss_by_reason(d, res["v1"]["rows"], a.logs, a.frames, seed)
         (d / "expert_quality.json").write_text(json.dumps(res))
         per_seed[seed] = res
         ov = res["overlaps"]
