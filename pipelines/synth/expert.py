@@ -63,7 +63,9 @@ class ExpertConfig:
     #: queue moving off at green; held at its current speed, the ego judged it could not clear and stopped)
     lead_accel_mps2: float = 1.0
     plan_horizon_m: float = 160.0
-    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=3.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
+    #: car following; standing 2 m behind a standing car, as drivers queue (PDM-Closed, NAVSIM's EP normaliser,
+    #: pulls up to 1 m: with 3 m every creep along a queue scored a metre less progress)
+    idm: IDMParams = IDMParams(time_gap_s=1.5, min_gap_m=2.0, max_accel_mps2=1.8, comfort_decel_mps2=2.0, delta=6.0)
     stop_idm: IDMParams = IDMParams(time_gap_s=0.8, min_gap_m=0.3, max_accel_mps2=1.8, comfort_decel_mps2=2.0)
     #: the car ahead in the next lane over through a two-lane corner (`traffic.corner_twin_leader`) is
     #: followed this far back: NAVSIM's TTC projects the ego's box 0.9 s straight ahead, across that lane
@@ -71,7 +73,7 @@ class ExpertConfig:
                                     delta=6.0)
     turn_weights: tuple[float, float, float] = (0.5, 0.3, 0.3)  # straight, left, right
     #: static obstacles: extra standing gap, so that there is room to steer around them (about 9 m in all)
-    static_extra_gap_m: float = 6.0
+    static_extra_gap_m: float = 7.0
     #: an obstacle that cannot be passed (a stream of oncoming cars, a crosswalk, the lane's end) is waited
     #: for this long at that distance; then the expert pulls up to the normal standing gap behind it, as a
     #: driver queues behind a broken-down car, and passes it no more (NAVSIM's EP compares the wait with
