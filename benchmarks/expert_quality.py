@@ -47,13 +47,19 @@ def _run(args: list[str]) -> None:
         raise SystemExit(f"{' '.join(args[:1])} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
 
 
+def world_keys(logs: int, frames: int, seed: int) -> dict:
+    """The [synth] keys (`SynthConfig` fields) of a seed's world: no LiDAR, no cameras, no nav splits, every
+    log in synth_train (all are scored). `build` writes the world from them, `ep_loss_by_reason` re-simulates it."""
+    return {"logs": logs, "frames_per_log": frames, "seed": seed, "lidar": False, "cameras": "none",
+            "test_fraction": 0.0, "nav_splits": False}
+
+
 def build(d: Path, logs: int, frames: int, seed: int, workers: int) -> None:
     """World, expert trajectories and the v1/v2 metric caches under `d`."""
     root = d / "root"
-    (d / "synth.toml").write_text("[synth]\ntest_fraction = 0.0\n")  # every log in synth_train: all are scored
-    _run(["synth", "--out", str(root), "--config", str(d / "synth.toml"), "--logs", str(logs), "--frames-per-log",
-          str(frames), "--no-lidar", "--cameras", "none", "--no-nav-splits", "--seed", str(seed), "--workers",
-          str(workers)])
+    keys = world_keys(logs, frames, seed)
+    (d / "synth.toml").write_text("[synth]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in keys.items()))
+    _run(["synth", "--out", str(root), "--config", str(d / "synth.toml"), "--workers", str(workers)])
     _run(["extract", "--split", "synth_train", "--data-root", str(root), "--out", str(d / "x.parquet"),
           "--workers", str(workers)])
     t = pq.read_table(d / "x.parquet")
@@ -111,8 +117,7 @@ def ep_loss_by_reason(d: Path, rows: list[dict], logs: int, frames: int, seed: i
     from pipelines.synth.stage import SynthConfig, city_of, log_name, network_for
     from pipelines.synth.world import simulate_log
 
-    cfg = SynthConfig(logs=logs, frames_per_log=frames, seed=seed, lidar=False, cameras="none",
-                      test_fraction=0.0, nav_splits=False)
+    cfg = SynthConfig(**world_keys(logs, frames, seed))
     loss = {r["token"]: 1.0 - r["ego_progress"] for r in rows}
     out: dict[str, float] = {}
     for li in range(logs):
