@@ -7,7 +7,9 @@ Prints, per preset: parameters and forward GMAC per sample (torch's FLOP counter
 to shared/spec/models.md section 6's estimate for the paper preset (65.6M, 135 GMAC); training samples/s
 (forward + backward + AdamW on the toy task's tensors, which have the feature store's shapes) and batch-1
 inference latency; peak memory (max RSS on CPU, max allocated on CUDA); and the cost of online PDM targets
-(sim_targets = vocab+refined: samples/s with and without, the "without" run being the baseline). On a CUDA
+(sim_targets = vocab+refined: samples/s with and without, the "without" run being the baseline); and the
+training samples/s of the CPU recipes (synth-small end to end, the baseline; transfuser-small; cddrive-cpu on
+its cached frozen trunk with the anchor subset) at one batch size in the same run. On a CUDA
 machine it also times the paper preset's bf16 training samples/s (goal >= 30 on one H100) and batch-1 FPS
 (goal >= 25).
 """
@@ -27,8 +29,9 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipelines.planner.losses import compute_losses  # noqa: E402
-from pipelines.planner.model import build_model  # noqa: E402
+from pipelines.planner.losses import compute_losses, transfuser_losses  # noqa: E402
+from pipelines.planner.model import TransfuserOutput, build_model  # noqa: E402
+from pipelines.train.perception_cache import freeze_trunk  # noqa: E402
 from pipelines.train.config import resolve_train_config  # noqa: E402
 from pipelines.train.loop import resolve_model  # noqa: E402
 from pipelines.train.presets import preset  # noqa: E402
@@ -76,15 +79,27 @@ def latency_s(model, data, device, reps: int) -> float:
 
 
 def train_samples_per_s(cfg, model, data, device, batch: int, steps: int, bf16: bool = False) -> float:
+    """Forward + backward + AdamW on one batch in memory. A frozen trunk (cddrive-cpu) is computed once and
+    passed in, as the perception cache does (its data loading, without image decoding, is not timed; nor is
+    the end-to-end presets')."""
+    extra = {}
+    if cfg.freeze_perception:
+        freeze_trunk(model)
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     b = batch_of(data, batch, device)
+    if cfg.freeze_perception:
+        with torch.no_grad():
+            extra["trunk"] = model.perception.trunk(b.inputs)
     ctx = torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else torch.autocast(device.type, enabled=False)
 
     def step():
         with ctx:
-            out = model(b.inputs, b.targets)
-            loss = compute_losses(out, b.targets, cfg.model, model.vocabulary).total
+            out = model(b.inputs, b.targets, **extra)
+            if isinstance(out, TransfuserOutput):
+                loss = transfuser_losses(out, b.targets, cfg.model).total
+            else:
+                loss = compute_losses(out, b.targets, cfg.model, model.vocabulary).total
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -141,6 +156,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--train-steps", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16, help="synth-small training batch")
+    ap.add_argument("--recipe-batch", type=int, default=32, help="batch of the CPU-recipe comparison")
     ap.add_argument("--skip-paper-latency", action="store_true")
     ap.add_argument("--skip-online", action="store_true")
     args = ap.parse_args()
@@ -165,6 +181,17 @@ def main() -> None:
     print(f"synth-small  params {n / 1e6:6.2f}M   forward {g:6.2f} GMAC/sample (paper: x{g and 127 / g:.0f})   "
           f"CPU batch-1 inference {lat * 1e3:6.0f} ms   CPU training {sps:6.1f} samples/s (batch {args.batch}, "
           f"{1e3 / sps:.0f} ms/sample)   peak RSS {max_rss_mb():,.0f} MB")
+    recipes = {}
+    for name, over in (("synth-small", {}), ("transfuser-small", {}),
+                       ("cddrive-cpu", {"init_perception": "(timed without one)"})):
+        cfg, model, data = setup(name, 256, name != "synth-small", cpu, over)
+        recipes[name] = train_samples_per_s(cfg, model, data, cpu, args.recipe_batch, args.train_steps)
+        del model
+    base = recipes["synth-small"]
+    print(f"CPU recipes, training samples/s at batch {args.recipe_batch} (same run; synth-small, end to end, is "
+          f"the baseline; goal for cddrive-cpu >= 10x):")
+    for name, sps in recipes.items():
+        print(f"  {name:17s} {sps:7.1f} samples/s  {sps / base:5.1f}x")
     if not args.skip_online:
         without, with_ = online_targets_cost(8, args.train_steps)
         print(f"online targets (synth-small, batch 8, 1 scorer process): vocab {without:.1f} samples/s (baseline), "

@@ -139,10 +139,13 @@ def main() -> None:
     ap.add_argument("--ridge", type=float, default=0.1, help="ridge penalty on standardised features")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/refiner_probe")
+    ap.add_argument("--model", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="overrides of the trained refiner's config (JSON values), e.g. anchor_pose_encoding=true")
     a = ap.parse_args()
     torch.set_num_threads(1)
     planner = Planner.load(a.checkpoint)
-    planner.cfg = dataclasses.replace(planner.cfg, refiner_dropout=0.0)
+    over = {k: json.loads(v) for k, v in (item.split("=", 1) for item in a.model)}
+    planner.cfg = dataclasses.replace(planner.cfg, refiner_dropout=0.0, **over)
     tr, te = frozen_features(planner, a.train_features), frozen_features(planner, a.test_features)
     vocab = planner.model.vocabulary
     k_tr, k_te = nearest(vocab, tr["gt"]), nearest(vocab, te["gt"])

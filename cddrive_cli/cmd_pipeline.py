@@ -13,7 +13,7 @@ failures than `max_failures` allows (checked once the stages have run).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -44,18 +44,21 @@ from .console import RichProgress, err, exit_on_failures, handle_errors, out, pr
 
 STAGES = ("synth", "extract", "build-vocab", "cache-metrics", "cache-features", "train", "eval")
 #: the agents the eval stage can run from the pipeline's own outputs
-PIPELINE_AGENTS = ("cddrive", "constant-velocity", "human", "pdm-closed", "vocab-oracle")
+PIPELINE_AGENTS = ("constant-velocity", "human", "pdm-closed", "vocab-oracle")
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
     """out_dir: where everything goes; data_root: an existing data root to use instead of synthesising
     one; vocab_split / targets_split: the splits the vocabulary and the training targets are built on;
-    test_split: the held-out split (validation while training, and evaluation); executor / workers: how
+    test_split: the held-out split (evaluation; validation while training unless val_split is set);
+    val_split: a validation split of training logs (e.g. synth_val of a world with `val_fraction`): its
+    targets and feature store are built too, and training validates on it; executor / workers: how
     sharded stages run; benchmark: v1 or v2 targets and evaluation; until: the last stage to run;
     train_launcher: command prefix of the training process (e.g. ["torchrun", "--nproc_per_node", "2"]:
-    both cores of a CPU machine, one thread each); eval_agents: the agents of the final table (cddrive =
-    the planner trained here; the first row is the reference of the paired differences); max_failures:
+    both cores of a CPU machine, one thread each); eval_agents: the agents of the final table (a run's name =
+    the planner it trained, RUN-vocab / RUN-refined its candidate-set variants, or a baseline; the first row is
+    the reference of the paired differences); max_failures:
     failed items a stage may have before the exit code is 3 (a count, or a share such as "2%")."""
 
     out_dir: str = "out/synth"
@@ -63,6 +66,7 @@ class PipelineConfig:
     vocab_split: str = "synth_train"
     targets_split: str = "synth_train"
     test_split: str = "synth_test"
+    val_split: str | None = None
     executor: str = "process"
     workers: int = 0
     benchmark: str = "v2"
@@ -74,10 +78,6 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.until not in STAGES:
             raise ConfigError(f"pipeline.until = {self.until!r}", expected=f"one of {', '.join(STAGES)}")
-        for a in self.eval_agents:
-            if a not in PIPELINE_AGENTS:
-                raise ConfigError(f"pipeline.eval_agents holds {a!r}", expected=f"some of {', '.join(PIPELINE_AGENTS)}",
-                                  fix="evaluate other agents with `cddrive eval` on the pipeline's outputs")
         if not self.eval_agents:
             raise ConfigError("pipeline.eval_agents is empty", expected="at least one agent, e.g. [\"cddrive\"]")
 
@@ -117,6 +117,9 @@ def pipeline(
                                                                "max_failures": max_failures})
     budget = FailureBudget.parse(pcfg.max_failures)
     checks: list[tuple[int, int, str]] = []  # (failed, attempted, what) per stage
+    names = {r.name: Path() for r in _runs(toml, config)}
+    for a in pcfg.eval_agents:  # refused before anything runs
+        _eval_spec(a, names, Path())
     _run_stages(config, toml, pcfg, fresh, checks)
     for n_failed, n_attempted, what in checks:
         exit_on_failures(n_failed, n_attempted, budget, what)
@@ -175,11 +178,13 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
                         toml.get("cache_metrics"), {"overwrite": True if fresh else None})
     v = mcfg.benchmark
     splits = {"train": resolve_split(pcfg.targets_split, root)}
-    if last > 4:  # training validates on, and eval runs on, the held-out split: its targets and features too
+    if pcfg.val_split:
+        splits["val"] = resolve_split(pcfg.val_split, root)
+    if last > 4:  # eval runs on (and training validates on, without val_split) the held-out split
         splits["test"] = resolve_split(pcfg.test_split, root)
     targets_dirs, cache_dirs = {}, {}
     for role, split in splits.items():
-        suffix = "" if role == "train" else "_test"
+        suffix = "" if role == "train" else f"_{role}"
         targets_dirs[role], cache_dirs[role] = base / f"targets_{v}{suffix}", base / f"metric_cache_{v}{suffix}"
         err.print(f"[4{n}] cache-metrics ({v}): {split.name} x {built.vocabulary.K} entries -> {targets_dirs[role]}")
         targets = cache_metrics(split, maps_root, cache_dirs[role], built.vocabulary.poses, targets_dirs[role], mcfg,
@@ -208,30 +213,33 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
     if last == 5:
         return
 
-    run_dir = base / "runs" / "cddrive"
-    files, section = split_paths(toml.get("train", {}))
-    if files:
-        raise ConfigError(f"[train] of {config} names {sorted(files)}",
-                          fix="leave them out: the pipeline trains on its own feature stores into <out>/runs/cddrive")
-    preset = str(section.pop("preset", "synth-small"))
-    text = dump_toml({"train": {**section, "features": str(stores["train"]), "val_features": str(stores["test"]),
-                                "vocab": str(built.vocabulary_path), "out": str(run_dir)}})
-    err.print(f"[6{n}] train ({preset}): {stores['train'].name} -> {run_dir}"
-              + (f" (launcher: {' '.join(pcfg.train_launcher)})" if pcfg.train_launcher else ""))
-    if fresh:
-        (run_dir / TRAIN_DONE).unlink(missing_ok=True)
-    ckpt, trained = ensure_run(run_dir, text, preset, subprocess_trainer(pcfg.train_launcher),
-                               key_extra=[_store_fingerprint(stores[r]) for r in ("train", "test")])
-    if not trained:
-        out.print(f"training: reusing the finished run in {run_dir} (same config and data)")
-    out.print(f"checkpoint: {ckpt}")
+    runs = _runs(toml, config)
+    val_role = "val" if "val" in stores else "test"
+    ckpts: dict[str, Path] = {}
+    for i, run in enumerate(runs):
+        run_dir = base / "runs" / run.name
+        section = {k: (str(base / "runs" / v[4:]) if isinstance(v, str) and v.startswith("run:") else v)
+                   for k, v in run.train.items()}
+        text = dump_toml({"train": {**section, "features": str(stores["train"]), "val_features": str(stores[val_role]),
+                                    "vocab": str(built.vocabulary_path), "out": str(run_dir)}})
+        launcher = run.launcher if run.launcher is not None else pcfg.train_launcher
+        err.print(f"[6{n}] train {i + 1}/{len(runs)} {run.name} ({run.preset}): {stores['train'].name} -> {run_dir}"
+                  + (f" (launcher: {' '.join(launcher)})" if launcher else ""))
+        if fresh:
+            (run_dir / TRAIN_DONE).unlink(missing_ok=True)
+        extra = [_store_fingerprint(stores[r]) for r in ("train", val_role)]
+        extra += [_run_fingerprint(Path(v)) for v in section.values() if isinstance(v, str) and Path(v) in
+                  {base / "runs" / r.name for r in runs[:i]}]
+        ckpt, trained = ensure_run(run_dir, text, run.preset, subprocess_trainer(launcher), key_extra=extra)
+        if not trained:
+            out.print(f"training: reusing the finished run in {run_dir} (same config and data)")
+        out.print(f"checkpoint: {ckpt}")
+        ckpts[run.name] = ckpt
     if last == 6:
         return
 
     ecfg_eval = layer_config(EvalConfig, {"benchmark": v}, toml.get("eval"))
-    specs = [AgentSpec(checkpoint=str(ckpt), name="cddrive") if a == "cddrive" else
-             AgentSpec(agent=a, targets=str(targets_dirs["test"]) if a == "vocab-oracle" else None)
-             for a in pcfg.eval_agents]
+    specs = [_eval_spec(a, ckpts, targets_dirs["test"]) for a in pcfg.eval_agents]
     eval_dir = base / "eval"
     if fresh:
         for a in pcfg.eval_agents:
@@ -247,6 +255,65 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
     if result.reused:
         out.print(f"reused finished evaluations: {', '.join(result.reused)}")
     out.print(f"table: {result.paths[1]} (also .csv, .tex); per-agent outputs under {eval_dir}")
+
+
+@dataclass(frozen=True)
+class PipelineRun:
+    """One training run of the pipeline ([[runs]], trained in order): name (its directory <out>/runs/<name>
+    and its eval agent name), preset, train (the `cddrive train` [train] keys, [train.model] as `model`; a
+    value "run:NAME" is the directory of an earlier run, e.g. init_perception = "run:transfuser"), launcher
+    (None: [pipeline] train_launcher)."""
+
+    name: str
+    preset: str = "synth-small"
+    train: dict = field(default_factory=dict)
+    launcher: tuple[str, ...] | None = None
+
+
+def _runs(toml: dict, config: Path) -> list[PipelineRun]:
+    """[[runs]] of the TOML, else the one run of its [train] section (named cddrive)."""
+    entries = toml.get("runs")
+    if entries is None:
+        files, section = split_paths(toml.get("train", {}))
+        entries = [{"name": "cddrive", "preset": str(section.pop("preset", "synth-small")), "train": section}]
+    runs = []
+    for e in entries:
+        run = layer_config(PipelineRun, e)
+        files, _ = split_paths(run.train)
+        if files:
+            raise ConfigError(f"run {run.name} of {config} names {sorted(files)}",
+                              fix="leave them out: the pipeline trains on its own feature stores into <out>/runs/NAME")
+        names = [r.name for r in runs]
+        for v in run.train.values():
+            if isinstance(v, str) and v.startswith("run:") and v[4:] not in names:
+                raise ConfigError(f"run {run.name} of {config} refers to {v!r}",
+                                  expected=f"an earlier run of [[runs]] ({', '.join(names) or 'none'})",
+                                  fix="list the run it starts from before it")
+        if run.name in names:
+            raise ConfigError(f"two runs named {run.name!r} in {config}", fix="give every [[runs]] entry its own name")
+        runs.append(run)
+    return runs
+
+
+def _eval_spec(agent: str, ckpts: dict[str, Path], test_targets: Path) -> AgentSpec:
+    """An eval agent of [pipeline] eval_agents: a run's name (its checkpoint), NAME-vocab / NAME-refined (a
+    CdDrive run with that candidate set), or a baseline."""
+    if agent in ckpts:
+        return AgentSpec(checkpoint=str(ckpts[agent]), name=agent)
+    for cset in ("vocab", "refined"):
+        if agent.endswith(f"-{cset}") and agent[:-len(cset) - 1] in ckpts:
+            return AgentSpec(checkpoint=str(ckpts[agent[:-len(cset) - 1]]), name=agent, candidate_set=cset)
+    if agent not in PIPELINE_AGENTS:
+        raise ConfigError(f"pipeline.eval_agents holds {agent!r}",
+                          expected=f"a run name ({', '.join(ckpts)}), RUN-vocab / RUN-refined, or one of "
+                                   f"{', '.join(PIPELINE_AGENTS)}")
+    return AgentSpec(agent=agent, targets=str(test_targets) if agent == "vocab-oracle" else None)
+
+
+def _run_fingerprint(run_dir: Path) -> str:
+    """What identifies a finished run another run starts from (its checkpoint's bytes)."""
+    import hashlib
+    return hashlib.sha256((run_dir / "last.pt").read_bytes()).hexdigest()[:16]
 
 
 def _store_fingerprint(store: Path) -> dict:

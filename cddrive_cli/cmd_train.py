@@ -72,7 +72,8 @@ def train_cmd(
     features: Optional[Path] = typer.Option(None, "--features", help="Training feature store (`cddrive cache-features`)."),
     val_features: Optional[Path] = typer.Option(None, "--val-features", help="Validation feature store (held-out split)."),
     vocab: Optional[Path] = typer.Option(None, "--vocab", help="Vocabulary .npy of the store [the one its manifest names]."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="paper | synth-small | ego-status-mlp [the TOML's, else paper]."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="paper | synth-small | cddrive-cpu | transfuser | transfuser-small | "
+                                                             "ego-status-mlp [the TOML's, else paper]."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [train] section (and [train.model]) override the preset."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
     device: Optional[str] = typer.Option(None, "--device", help="auto | cpu | cuda [auto]."),
@@ -86,6 +87,12 @@ def train_cmd(
     online_workers: Optional[int] = typer.Option(None, "--online-workers", help="Scorer processes for online targets (0 = one per core)."),
     image_weights: Optional[Path] = typer.Option(None, "--image-weights", help="ImageNet ResNet-34 state dict (torchvision or timm names)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps (smoke runs)."),
+    init_perception: Optional[Path] = typer.Option(None, "--init-perception", help="A trained run (directory or "
+                                                   ".pt, e.g. --preset transfuser-small) whose perception trunk "
+                                                   "initialises this model's."),
+    freeze_perception: Optional[bool] = typer.Option(None, "--freeze-perception/--train-perception",
+                                                     help="Freeze the initialised trunk (computed once per scene "
+                                                          "and cached) or keep training it [preset]."),
     toy_scenes: Optional[int] = typer.Option(None, "--toy-scenes", help="Train on N scenes of the built-in toy task instead of a store (smoke test)."),
 ) -> None:
     """Train a planner; checkpoints every epoch (atomic), Ctrl-C writes a resumable one."""
@@ -100,14 +107,16 @@ def train_cmd(
     cli = {"device": device, "epochs": epochs, "batch_size": batch_size, "lr": lr, "seed": seed, "num_workers": workers,
            "sim_targets": sim_targets, "metric_cache": str(metric_cache) if metric_cache else None,
            "online_workers": online_workers, "image_weights": str(image_weights) if image_weights else None,
-           "max_steps": max_steps}
+           "max_steps": max_steps, "init_perception": str(init_perception) if init_perception else None,
+           "freeze_perception": freeze_perception}
     cfg = resolve_train_config(preset_overrides(name), {k: v for k, v in toml.items() if k != "preset"}, cli,
                                {"preset": name})
     if toy_scenes:
         data = toy_data(toy_scenes, max(1, toy_scenes // 4), k=cfg.model.vocab_size if cfg.model.vocab_size <= 64 else 16,
                         seed=cfg.seed, camera=cfg.model.use_camera)
     else:
-        data = load_feature_data(features, val_features, _vocabulary(features, vocab))
+        data = load_feature_data(features, val_features, _vocabulary(features, vocab),
+                                 cameras=None if cfg.model.use_camera and cfg.model.kind != "ego_status_mlp" else False)
     result = train(cfg, data, out_dir, resume=resume, progress=RichTrainProgress())
     if result.interrupted:
         err.print(f"[yellow]stopped[/] at step {result.steps}; resume with: cddrive train --out {out_dir} --resume "

@@ -10,7 +10,7 @@
 - vocab-oracle: the vocabulary entry with the best PDM target score (`cddrive cache-metrics` on the same
   split: NAVSIM's score, human filter applied in v2): the upper bound of selecting from this vocabulary.
   Privileged (the targets are computed from the future).
-- cddrive / ego-status-mlp: a trained planner (`cddrive train`, `Planner.plan(PlannerInputs)`), with the
+- cddrive / transfuser / ego-status-mlp: a trained planner (`cddrive train`, `Planner.plan(PlannerInputs)`), with the
   inference-time candidate-set variants of the ablations passed into the planner.
 
 An agent without candidates returns its one trajectory as a single candidate (PlanOutput's contract). The
@@ -35,7 +35,11 @@ from pipelines.planner.planner import scene_seeds
 log = logging.getLogger(__name__)
 
 #: agent names of `cddrive eval --agent`
-AGENT_NAMES = ("cddrive", "ego-status-mlp", "constant-velocity", "human", "pdm-closed", "vocab-oracle")
+AGENT_NAMES = ("cddrive", "transfuser", "ego-status-mlp", "constant-velocity", "human", "pdm-closed", "vocab-oracle")
+#: trained planners that regress one trajectory (no candidates, no sim heads, no vocabulary)
+TRAJECTORY_PLANNERS = ("transfuser", "ego-status-mlp")
+#: agents that are a `cddrive train` checkpoint
+PLANNER_AGENTS = ("cddrive",) + TRAJECTORY_PLANNERS
 #: candidate sets of the planner's inference-time ablation
 CANDIDATE_SETS = ("unified", "vocab", "refined")
 #: NAVSIM's default TrajectorySampling(time_horizon=4, interval_length=0.5)
@@ -262,7 +266,7 @@ class PlannerAgent:
 
     Args:
         planner: the loaded planner.
-        kind: "cddrive" or "ego-status-mlp" (must be the checkpoint's).
+        kind: one of PLANNER_AGENTS (must be the checkpoint's).
         name: label (default: kind plus the variant).
         device: where inputs go ("cpu", "cuda", ...).
         candidate_set: unified | vocab | refined.
@@ -277,19 +281,19 @@ class PlannerAgent:
     def __init__(self, planner: PlannerLike, kind: str = "cddrive", *, name: str | None = None,
                  device: str = "cpu", candidate_set: str = "unified", num_candidates: int | None = None,
                  subset_seed: int = 0):
-        if kind not in ("cddrive", "ego-status-mlp"):
-            raise ConfigError(f"planner agent kind {kind!r}", expected="cddrive or ego-status-mlp")
+        if kind not in PLANNER_AGENTS:
+            raise ConfigError(f"planner agent kind {kind!r}", expected=f"one of {PLANNER_AGENTS}")
         have = str(getattr(planner, "kind", ""))
         if kind != have:
             raise ConfigError(f"agent {kind} given a checkpoint of preset {getattr(planner, 'preset', '')!r} "
                               f"(a {have or 'unknown'} model)",
-                              fix="use --agent ego-status-mlp for checkpoints of `cddrive train --preset "
-                                  "ego-status-mlp` and --agent cddrive for the others")
+                              fix="use --agent ego-status-mlp / transfuser for checkpoints of `cddrive train "
+                                  "--preset ego-status-mlp` / `transfuser[-small]` and --agent cddrive for the others")
         if candidate_set not in CANDIDATE_SETS:
             raise ConfigError(f"candidate set {candidate_set!r}", expected=f"one of {CANDIDATE_SETS}")
-        if kind == "ego-status-mlp" and (candidate_set != "unified" or num_candidates is not None):
-            raise ConfigError("candidate-set variants of the ego-status MLP", expected="a CdDrive checkpoint",
-                              fix="drop --candidate-set / --num-candidates for the ego-status MLP")
+        if kind in TRAJECTORY_PLANNERS and (candidate_set != "unified" or num_candidates is not None):
+            raise ConfigError(f"candidate-set variants of {kind}", expected="a CdDrive checkpoint",
+                              fix=f"drop --candidate-set / --num-candidates for {kind}")
         self.planner, self.kind, self.device = planner, kind, device
         self.candidate_set, self.num_candidates, self.subset_seed = candidate_set, num_candidates, subset_seed
         subset = anchor_subset(int(getattr(planner, "num_anchors", 0)), num_candidates, subset_seed)
@@ -307,7 +311,7 @@ class PlannerAgent:
             raise MissingDataError(f"agent {self.name} needs planner inputs (the feature store) for "
                                    f"{len(batch)} scene(s)", fix="pass --features DIR (`cddrive cache-features`)")
         with torch.no_grad():
-            if self.kind == "ego-status-mlp":
+            if self.kind in TRAJECTORY_PLANNERS:
                 out = self.planner.plan(batch.inputs.to(self.device))
             else:  # the diffusion noise is seeded by the scene token: the same plan in any batch
                 out = self.planner.plan(batch.inputs.to(self.device), candidate_set=self.candidate_set,

@@ -22,6 +22,7 @@ from pipelines.core.progress import NullProgress, Progress
 from pipelines.pdm.stages import vocabulary_hash
 from pipelines.scenes.filters import Split
 
+from .agents import PLANNER_AGENTS
 from .loop import EvalConfig, run_eval
 from .results import read_scores_csv
 from .sources import AgentSpec, FeatureSource, build_agent
@@ -91,7 +92,7 @@ def compare_agents(specs: Sequence[AgentSpec], split: Split, maps_root: str | Pa
         name = spec.name or spec.kind
         spec = dataclasses.replace(spec, name=name)
         d = out_dir / name
-        planner = spec.kind in ("cddrive", "ego-status-mlp")
+        planner = spec.kind in PLANNER_AGENTS
         ran = evaluate_once(spec, split, maps_root, cache_dir, d, config, features=features if planner else None,
                             features_path=features_path if planner else None, vocabulary=vocabulary,
                             executor=executor, progress=progress)

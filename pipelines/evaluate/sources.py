@@ -25,8 +25,8 @@ from pipelines.features.dataset import FeatureDataset
 from pipelines.pdm.stages import TARGETS_DIR, TARGETS_STAGE, vocabulary_hash
 from pipelines.planner.planner import Planner
 
-from .agents import (AGENT_NAMES, Agent, ConstantVelocityAgent, HumanAgent, OracleTargets, PDMClosedAgent,
-                     PlannerAgent, PlannerLike, VocabOracleAgent)
+from .agents import (AGENT_NAMES, PLANNER_AGENTS, TRAJECTORY_PLANNERS, Agent, ConstantVelocityAgent, HumanAgent,
+                     OracleTargets, PDMClosedAgent, PlannerAgent, PlannerLike, VocabOracleAgent)
 from .results import CSV_COLUMNS
 
 
@@ -154,7 +154,7 @@ def check_planner(planner: PlannerLike, benchmark: str, *, features_vocab: str |
         raise ManifestMismatchError(f"{source} has an image branch but the feature store holds no camera input",
                                     expected="features cached with cameras (`cddrive cache-features --cameras on`)",
                                     fix="cache the split's features with cameras, or evaluate a LiDAR-only planner")
-    if getattr(planner, "kind", "cddrive") == "ego-status-mlp":
+    if getattr(planner, "kind", "cddrive") in TRAJECTORY_PLANNERS:
         return
     have = getattr(planner, "benchmark", None)
     if have != benchmark:
@@ -283,7 +283,7 @@ def build_agent(spec: AgentSpec, benchmark: str, *, vocabulary: np.ndarray | Non
         or targets of another version or vocabulary.
     """
     kind = spec.kind
-    if kind in ("cddrive", "ego-status-mlp"):
+    if kind in PLANNER_AGENTS:
         if not spec.checkpoint:
             raise ConfigError(f"agent {kind} needs --checkpoint", fix="pass the last.pt of its `cddrive train` run")
         device = resolve_device(spec.device)

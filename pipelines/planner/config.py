@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from ..core.errors import ConfigError
 from ..pdm.config import TARGET_SUBSCORES
 
-MODEL_KINDS = ("cddrive", "ego_status_mlp")
+MODEL_KINDS = ("cddrive", "ego_status_mlp", "transfuser")
 CANDIDATE_SETS = ("vocab", "refined", "unified")
 REFINERS = ("diffusion", "regression")
 DECISION_RULES = ("sum_log", "log_weighted_sum", "linear")
@@ -41,6 +41,9 @@ class PlannerConfig:
         cascade_stages: decoder stages (2) [paper].
         norm_x_m, norm_y_m: the (min, max) metres mapped to [-1, 1] before noising (DiffusionDrive, D18).
         anchor_embedding: a learned per-anchor query embedding besides the noisy points (D4).
+        anchor_pose_encoding: also an MLP encoding of the clean anchor's poses (n x 3, normalised), shared by
+            every anchor (D4 "poses"): the query then knows its anchor exactly whatever the noise, so a
+            residual that depends on the anchor is learned from every scene, not only by that anchor's rows.
         bev_semantic_stride: decode the BEV maps at 1/stride of the target resolution and compare them with
             the target pixels at the centres of stride x stride blocks (1 = full 128 x 256; CPU presets use 4).
     HATNA [paper]: hatna on/off, kernel size 5, sigma (not in the paper: 1.0), alpha 1, eps 1e-6, gain.
@@ -49,12 +52,17 @@ class PlannerConfig:
         scorer_train_vocab / scorer_train_refined: candidates of each source the scorer sees per sample in
             training (None = all K; a random subset that always holds the expert-nearest one otherwise);
             every candidate is scored at test.
+        train_anchors: refine only this many anchors nearest the expert (plus the scorer's refined subset)
+            in training (None = all K): the same loss while the refined winner is among them, at a fraction
+            of the refiner's cost (`benchmarks/anchor_subset.py` measures how often it is).
         wm_layers, wm_ffn, traj_enc_layers: world-model and trajectory-encoder transformers (2, 512).
         metric_names: the sub-scores the sim heads predict, in the targets' order (set from the data).
         decision: "sum_log" (default, D15) | "log_weighted_sum" | "linear"; w_imitation and
             metric_weights the score weights [paper: im 0.05, NC 0.5, DAC 0.5, EP 1, TTC 1, comfort 1].
     Losses [paper]: lambda_traj 4, lambda_im 0.01, lambda_sim 0.1, lambda_lwm 0.1, lambda_bev 10,
         lambda_agent 0.1; focal alpha 0.5 / gamma 2 (WoTE) for the BEV maps; wta_winner D6.
+    TransFuser (kind "transfuser"; NAVSIM's agent: the same perception, an MLP trajectory head on the ego
+        query): tf_trajectory_weight 10, tf_agent_class_weight 10, tf_agent_box_weight 1, tf_bev_weight 10.
     """
 
     kind: str = "cddrive"
@@ -98,6 +106,7 @@ class PlannerConfig:
     norm_x_m: tuple[float, ...] = (-1.2, 55.7)
     norm_y_m: tuple[float, ...] = (-20.0, 26.0)
     anchor_embedding: bool = True
+    anchor_pose_encoding: bool = False
     refiner_dropout: float = 0.1
     # ---- HATNA
     hatna: bool = True
@@ -110,6 +119,7 @@ class PlannerConfig:
     candidate_set: str = "unified"
     scorer_train_vocab: int | None = None
     scorer_train_refined: int | None = None
+    train_anchors: int | None = None
     traj_enc_layers: int = 2
     wm_layers: int = 2
     wm_ffn: int = 512
@@ -132,6 +142,11 @@ class PlannerConfig:
     focal_gamma: float = 2.0
     agent_focal_alpha: float = 0.25
     wta_winner: str = "refined"
+    # ---- TransFuser (NAVSIM's transfuser_config.py loss weights)
+    tf_trajectory_weight: float = 10.0
+    tf_agent_class_weight: float = 10.0
+    tf_agent_box_weight: float = 1.0
+    tf_bev_weight: float = 10.0
     # ---- ego-status MLP (NAVSIM's baseline agent)
     mlp_hidden: int = 512
 

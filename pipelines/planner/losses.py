@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from ..features.batch import PlannerTargets
 from .config import PlannerConfig
-from .model import ModelOutput, trajectory_distance
+from .model import ModelOutput, TransfuserOutput, trajectory_distance
 from .output import SOURCE_VOCAB
 
 
@@ -52,7 +52,7 @@ def wta_l1(stages: list[torch.Tensor], anchors: torch.Tensor, gt: torch.Tensor, 
     """Winner-take-all L1 summed over the cascade.
 
     Args:
-        stages: per stage (B, K, n, 3) predictions; anchors (K, n, 3); gt (B, n, 3).
+        stages: per stage (B, K, n, 3) predictions; anchors (K, n, 3), or (B, K, n, 3) per scene; gt (B, n, 3).
         winner: "refined" (argmin over each stage's own predictions) or "anchor" (over the anchors).
     Returns:
         scalar sum_s mean_{b, n, 3} |R_s[b, k*] - gt|.
@@ -60,7 +60,7 @@ def wta_l1(stages: list[torch.Tensor], anchors: torch.Tensor, gt: torch.Tensor, 
     b = gt.shape[0]
     rows = torch.arange(b, device=gt.device)
     total = gt.new_zeros(())
-    k_anchor = trajectory_distance(anchors[None], gt[:, None]).argmin(1)
+    k_anchor = trajectory_distance(anchors if anchors.dim() == 4 else anchors[None], gt[:, None]).argmin(1)
     for pred in stages:
         k = trajectory_distance(pred.detach(), gt[:, None]).argmin(1) if winner == "refined" else k_anchor
         total = total + (pred[rows, k] - gt).abs().mean()
@@ -155,7 +155,7 @@ def compute_losses(out: ModelOutput, targets: PlannerTargets, cfg: PlannerConfig
             (sim_targets = "vocab+refined"), refined_valid (B, S_r) bool; None: vocabulary targets only.
     """
     gt = targets.trajectory
-    traj = wta_l1(out.stages, anchors, gt, cfg.wta_winner)
+    traj = wta_l1(out.stages, anchors if out.refined_ids is None else anchors[out.refined_ids], gt, cfg.wta_winner)
     is_vocab = out.source == SOURCE_VOCAB                                                # (C,)
     im = imitation_loss(out.imitation_logits, out.candidates, gt, is_vocab if cfg.imitation_over == "vocab" else None)
     b, c, m = out.sim_logits.shape
@@ -176,9 +176,32 @@ def compute_losses(out: ModelOutput, targets: PlannerTargets, cfg: PlannerConfig
     p = out.perception
     bev = focal_loss(p.bev_logits, targets.bev_semantic, cfg.focal_alpha, cfg.focal_gamma) \
         if p.bev_logits is not None else zero
-    agent = agent_loss(p.agent_states, p.agent_logits, targets.agent_states, targets.agent_valid, cfg.agent_focal_alpha)
+    agent = agent_loss(p.agent_states, p.agent_logits, targets.agent_states, targets.agent_valid, cfg.agent_focal_alpha) \
+        if p.agent_states is not None else zero      # None: a frozen trunk (its agent loss is a constant)
     terms = dict(traj=cfg.lambda_traj * traj, im=cfg.lambda_im * im, sim=cfg.lambda_sim * sim,
                  lwm=cfg.lambda_lwm * lwm, bev=cfg.lambda_bev * bev, agent=cfg.lambda_agent * agent)
+    return LossTerms(total=sum(terms.values()), **terms)
+
+
+def transfuser_losses(out: TransfuserOutput, targets: PlannerTargets, cfg: PlannerConfig) -> LossTerms:
+    """NAVSIM's TransFuser loss (transfuser_loss.py): 10 L1(trajectory) + 10 agent BCE + 1 agent box L1 +
+    10 BEV cross-entropy (weights `tf_*` of the config). Agents matched per scene as in `agent_loss`; the BEV
+    term on our semantic map (8 classes, the pixels `focal_loss` compares), CE = focal with alpha 1, gamma 0.
+    Reported as traj, bev and agent (class + box); im, sim and lwm are 0."""
+    p = out.perception
+    traj = F.l1_loss(out.trajectory.float(), targets.trajectory.float())
+    pred_idx, gt_idx = hungarian_match(p.agent_states, p.agent_logits, targets.agent_states, targets.agent_valid)
+    rows = torch.arange(p.agent_states.shape[0], device=gt_idx.device)[:, None]
+    matched_valid = targets.agent_valid[rows, gt_idx]                                   # (B, G)
+    labels = torch.zeros_like(p.agent_logits, dtype=torch.float32)
+    labels[rows.expand_as(pred_idx)[matched_valid], pred_idx[matched_valid]] = 1.0
+    cls = F.binary_cross_entropy_with_logits(p.agent_logits.float(), labels)
+    l1 = (p.agent_states[rows, pred_idx].float() - targets.agent_states[rows, gt_idx].float()).abs().sum(-1)
+    box = (l1 * matched_valid).sum() / matched_valid.sum().clamp(min=1)
+    zero = traj.new_zeros(())
+    bev = focal_loss(p.bev_logits, targets.bev_semantic, 1.0, 0.0) if p.bev_logits is not None else zero
+    terms = dict(traj=cfg.tf_trajectory_weight * traj, im=zero, sim=zero, lwm=zero, bev=cfg.tf_bev_weight * bev,
+                 agent=cfg.tf_agent_class_weight * cls + cfg.tf_agent_box_weight * box)
     return LossTerms(total=sum(terms.values()), **terms)
 
 

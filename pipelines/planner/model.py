@@ -13,16 +13,19 @@ Shapes: B scenes, K anchors, n poses, C candidates, M sub-scores, D width.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from contextlib import nullcontext
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import torch
 from torch import nn
 
+from ..core.errors import ConfigError
 from ..features.batch import PlannerInputs, PlannerTargets
 from .config import PlannerConfig
 from .output import SOURCE_REFINED, SOURCE_VOCAB
-from .perception import Perception, PerceptionModule
+from .perception import Perception, PerceptionModule, Trunk, front_half
 from .refiner import Refiner
 from .scorer import ScoreHeads
 from .world_model import WorldModelScorer
@@ -39,6 +42,8 @@ class ModelOutput:
         perception: the perception outputs (agents, BEV logits).
         future_bev_logits: (B, 8, 128, 256) of the sampled anchor (training with targets), else None.
         hook_result: what the refined-candidates hook returned (online targets), else None.
+        refined_ids: (B, R) vocabulary index of each refined column of `stages` in training (all K in
+            order unless `train_anchors` is set), else None.
     """
 
     stages: list[torch.Tensor]
@@ -50,6 +55,7 @@ class ModelOutput:
     perception: Perception
     future_bev_logits: torch.Tensor | None = None
     hook_result: Any = None
+    refined_ids: torch.Tensor | None = None
 
     @property
     def refined(self) -> torch.Tensor:
@@ -63,15 +69,39 @@ def trajectory_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).flatten(-2).norm(dim=-1)
 
 
-def _subset(dist: torch.Tensor, size: int | None, forced: list[torch.Tensor]) -> torch.Tensor:
-    """(B, K) indices -> (B, S) a random subset per row holding the `forced` (B,) indices; all K if size is None."""
-    b, k = dist.shape
-    if size is None or size >= k:
-        return torch.arange(k, device=dist.device).expand(b, k)
-    key = torch.rand(b, k, device=dist.device)
+def _subset_key(b: int, k: int, size: int | None, device: torch.device) -> torch.Tensor | None:
+    """The random key (B, K) of a training subset of `size` of K (drawn from the global RNG), None for all K."""
+    return None if size is None or size >= k else torch.rand(b, k, device=device)
+
+
+def _subset(key: torch.Tensor | None, size: int | None, forced: list[torch.Tensor], k: int) -> torch.Tensor:
+    """(B, K) key -> (B, S) indices of 0 .. K-1: the `forced` (B,) indices first, then the smallest keys; with
+    key None (no subset) all K in order."""
+    if key is None:
+        return torch.arange(k, device=forced[0].device).expand(forced[0].shape[0], k)
+    key = key.clone()
     for i, f in enumerate(forced):
         key.scatter_(1, f[:, None], -1.0 - i)
     return key.argsort(dim=1)[:, :size]
+
+
+def _refined_anchors(d_vocab: torch.Tensor, key_r: torch.Tensor | None, nearest: int | None,
+                     subset: int | None) -> torch.Tensor:
+    """The vocabulary indices (B, R) a training pass refines.
+
+    d_vocab (B, K) each anchor's distance to the expert; key_r the scorer's refined-subset key. All K in
+    order when `nearest` is None or >= K; else the `nearest` anchors nearest the expert followed by the
+    `subset` smallest keys of key_r (a superset of every anchor the scorer's subset can hold, whichever
+    refined candidate wins); an anchor may appear twice (refined twice, identically)."""
+    b, k = d_vocab.shape
+    if nearest is None or nearest >= k:
+        return torch.arange(k, device=d_vocab.device).expand(b, k)
+    near = d_vocab.topk(nearest, dim=1, largest=False).indices
+    if key_r is None:
+        raise ConfigError(f"model.train_anchors = {nearest} of K = {k} with the scorer trained on every refined "
+                          "candidate", expected="scorer_train_refined < K (the scorer's subset the extra anchors cover)",
+                          fix="set model.scorer_train_refined (e.g. 16), or drop train_anchors")
+    return torch.cat([near, key_r.topk(subset, dim=1, largest=False).indices], dim=1)
 
 
 class CdDrive(nn.Module):
@@ -85,11 +115,21 @@ class CdDrive(nn.Module):
         self.refiner = Refiner(cfg)
         self.scorer = WorldModelScorer(cfg)
         self.heads = ScoreHeads(cfg)
+        self.trunk_frozen = False  # set by pipelines.train.perception_cache.freeze_trunk
 
-    def forward(self, inputs: PlannerInputs, targets: PlannerTargets | None = None,
+    def train(self, mode: bool = True) -> "CdDrive":
+        super().train(mode)
+        if self.trunk_frozen:  # a frozen trunk keeps its BatchNorm statistics and no dropout
+            for name in PerceptionModule.TRUNK_MODULES:
+                module = getattr(self.perception, name)
+                if isinstance(module, nn.Module):
+                    module.eval()
+        return self
+
+    def forward(self, inputs: PlannerInputs | None, targets: PlannerTargets | None = None,
                 refined_hook: Callable[[torch.Tensor, torch.Tensor], Any] | None = None,
                 candidate_set: str | None = None, anchors: torch.Tensor | None = None,
-                noise_seeds: torch.Tensor | None = None) -> ModelOutput:
+                noise_seeds: torch.Tensor | None = None, trunk: Trunk | None = None) -> ModelOutput:
         """Training (module.training and targets given) or test forward.
 
         candidate_set overrides the config's ("vocab" | "refined" | "unified") at test time, and anchors
@@ -97,6 +137,11 @@ class CdDrive(nn.Module):
         only those: the "number of candidates" ablation), so one checkpoint serves the inference-time
         ablations. The scorer attends across the candidates it is given, so these change the scores too.
         noise_seeds (B,) int64 seeds the test-time diffusion noise per scene (None: the global RNG).
+        trunk: precomputed outputs of the frozen perception trunk (the perception cache); inputs is then unused.
+
+        In training with `train_anchors = M`, only the M anchors nearest the expert plus the scorer's random
+        training subset of refined candidates are refined (the decoder has no attention across anchors, so
+        while the refined winner is among the M nearest anchors the loss is the one of refining all K).
 
         refined_hook(refined (B, S, n, 3), anchor (B, S)) is called with the refined candidates the scorer
         will see, before the scorer runs (so online scoring overlaps the world model); its return value is
@@ -108,25 +153,38 @@ class CdDrive(nn.Module):
             raise ValueError("an anchor subset is a test-time variant; training refines every anchor")
         if anchors is not None:
             anchors = anchors.to(self.vocabulary.device, torch.long)
-        p = self.perception(inputs, with_semantic=targets is not None)
+        if trunk is None:
+            with torch.no_grad() if self.trunk_frozen else nullcontext():
+                trunk = self.perception.trunk(inputs)
+        p = self.perception.heads(trunk, with_semantic=targets is not None, with_agents=not self.trunk_frozen)
         vocabulary = self.vocabulary if anchors is None else self.vocabulary[anchors]     # (K', n, 3)
-        stages = self.refiner(vocabulary, p.dense_bev, p.agent_query, p.ego_query, anchor_ids=anchors,
-                              noise_seeds=noise_seeds)
-        refined = stages[-1].detach()
-        b, k = refined.shape[:2]
+        b, k = p.tokens.shape[0], vocabulary.shape[0]
+        dev = p.tokens.device
         vocab = vocabulary[None].expand(b, -1, -1, -1)
+        vocab_ids = torch.arange(k, device=dev) if anchors is None else anchors           # (K',)
         cset = candidate_set or cfg.candidate_set
         use_vocab = cset in ("vocab", "unified") or train
         use_refined = cset in ("refined", "unified")
+        refined_ids = None
         if train:
             gt = targets.trajectory[:, None]
-            idx_v = _subset(trajectory_distance(vocab, gt), cfg.scorer_train_vocab,
-                            [targets.future_anchor, trajectory_distance(vocab, gt).argmin(1)])
-            idx_r = _subset(trajectory_distance(refined, gt), cfg.scorer_train_refined,
-                            [trajectory_distance(refined, gt).argmin(1)])
+            noise = self.refiner.training_noise(b, dev) if cfg.refiner == "diffusion" else None
+            d_vocab = trajectory_distance(vocab, gt)                                        # (B, K)
+            key_v = _subset_key(b, k, cfg.scorer_train_vocab, dev)
+            key_r = _subset_key(b, k, cfg.scorer_train_refined, dev)
+            refined_ids = _refined_anchors(d_vocab, key_r, cfg.train_anchors, cfg.scorer_train_refined)
+            stages = self.refiner(self.vocabulary[refined_ids], p.dense_bev, p.agent_query, p.ego_query,
+                                  anchor_ids=refined_ids, train_noise=noise)
+            refined = stages[-1].detach()                                                   # (B, R, n, 3)
+            idx_v = _subset(key_v, cfg.scorer_train_vocab, [targets.future_anchor, d_vocab.argmin(1)], k)
+            winner = refined_ids.gather(1, trajectory_distance(refined, gt).argmin(1, keepdim=True))[:, 0]
+            idx_r = _subset(key_r, cfg.scorer_train_refined, [winner], k)                   # anchor ids
+            col_r = (refined_ids[:, None, :] == idx_r[..., None]).float().argmax(-1)        # their columns
         else:
-            idx_v = idx_r = torch.arange(k, device=refined.device).expand(b, k)
-        vocab_ids = torch.arange(k, device=refined.device) if anchors is None else anchors          # (K',)
+            stages = self.refiner(vocabulary, p.dense_bev, p.agent_query, p.ego_query, anchor_ids=anchors,
+                                  noise_seeds=noise_seeds)
+            refined = stages[-1].detach()
+            idx_v = idx_r = col_r = torch.arange(k, device=dev).expand(b, k)
         parts, sources, anchor_cols = [], [], []
         if use_vocab:
             parts.append(torch.gather(vocab, 1, idx_v[..., None, None].expand(-1, -1, *vocab.shape[2:])))
@@ -134,7 +192,7 @@ class CdDrive(nn.Module):
             anchor_cols.append(vocab_ids[idx_v])
         hook_result = None
         if use_refined:
-            sel = torch.gather(refined, 1, idx_r[..., None, None].expand(-1, -1, *refined.shape[2:]))
+            sel = torch.gather(refined, 1, col_r[..., None, None].expand(-1, -1, *refined.shape[2:]))
             if refined_hook is not None:
                 hook_result = refined_hook(sel, idx_r)
             parts.append(sel)
@@ -150,7 +208,7 @@ class CdDrive(nn.Module):
                 fb = b1[torch.arange(b, device=b1.device), col] + self.scorer.future_pos     # (B, g*g, D)
                 fut = self.perception.semantic(fb)
         return ModelOutput(stages, cands, torch.cat(sources).to(cands.device), torch.cat(anchor_cols, dim=1), im, sim,
-                           p, fut, hook_result)
+                           p, fut, hook_result, refined_ids)
 
 
 class EgoStatusMLP(nn.Module):
@@ -173,10 +231,56 @@ class EgoStatusMLP(nn.Module):
         return self.mlp(x).view(-1, self.cfg.num_poses, 3)
 
 
+@dataclass(frozen=True)
+class TransfuserOutput:
+    """trajectory (B, n, 3) the regressed poses (heading pi tanh); perception: agents and BEV logits."""
+
+    trajectory: torch.Tensor
+    perception: Perception
+
+
+class TransfuserPlanner(nn.Module):
+    """NAVSIM's TransFuser agent (navsim/agents/transfuser/transfuser_model.py; models.md 3.3) on CdDrive's
+    perception trunk: the trajectory head is an MLP on the ego query, D -> d_ffn -> n * 3, heading pi tanh;
+    the BEV semantic head on P3 (conv 3x3 + ReLU, conv 1x1 to the classes; the front half of the grid
+    resized to the target, as CdDrive's decoder does); the agent head of the trunk.
+
+    The trunk is CdDrive's own (same names, same shapes), so a trained TransFuser run initialises CdDrive's
+    (`cddrive train --init-perception RUN`), whose ego query then carries the ego's future.
+    """
+
+    def __init__(self, cfg: PlannerConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.perception = PerceptionModule(cfg, dense=False, semantic=False)
+        f = cfg.fpn_channels
+        self.bev_head = nn.Sequential(nn.Conv2d(f, f, 3, padding=1), nn.ReLU(inplace=True),
+                                      nn.Conv2d(f, cfg.num_bev_classes, 1))
+        self.out_hw = tuple(h // cfg.bev_semantic_stride for h in cfg.bev_semantic_hw)
+        self.trajectory_head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_ffn), nn.ReLU(inplace=True),
+                                             nn.Linear(cfg.d_ffn, cfg.num_poses * 3))
+
+    def forward(self, inputs: PlannerInputs, targets: PlannerTargets | None = None,
+                refined_hook=None) -> TransfuserOutput:
+        t = self.perception.trunk(inputs)
+        p = self.perception.heads(t, with_semantic=False, with_agents=targets is not None)
+        if targets is not None:
+            p = replace(p, bev_logits=front_half(self.bev_head(t.p3), self.out_hw, self.cfg.bev_semantic_x_flip))
+        return TransfuserOutput(self.head(t.ego_query), p)
+
+    def head(self, ego_query: torch.Tensor) -> torch.Tensor:
+        """(B, 1, D) -> (B, n, 3) poses, heading = pi tanh."""
+        raw = self.trajectory_head(ego_query[:, 0]).view(-1, self.cfg.num_poses, 3)
+        return torch.cat([raw[..., :2], math.pi * raw[..., 2:].tanh()], dim=-1)
+
+
 def build_model(cfg: PlannerConfig, vocabulary: torch.Tensor | None) -> nn.Module:
-    """The network a config describes (`kind`): CdDrive (needs the (K, n, 3) vocabulary) or the ego MLP."""
+    """The network a config describes (`kind`): CdDrive (needs the (K, n, 3) vocabulary), TransFuser or the
+    ego MLP."""
     if cfg.kind == "ego_status_mlp":
         return EgoStatusMLP(cfg)
+    if cfg.kind == "transfuser":
+        return TransfuserPlanner(cfg)
     if vocabulary is None:
         raise ValueError("CdDrive needs its vocabulary")
     return CdDrive(cfg, torch.as_tensor(vocabulary))

@@ -27,14 +27,30 @@ from .transfuser import TransfuserBackbone
 
 
 @dataclass(frozen=True)
+class Trunk:
+    """What the TransFuser trunk computes (the part `--init-perception` shares and `freeze_perception` freezes):
+    tokens (B, g*g, D), status (B, D), ego_query (B, 1, D), agent_query (B, A, D), p3 (B, fpn, P, P)."""
+
+    tokens: torch.Tensor
+    status: torch.Tensor
+    ego_query: torch.Tensor
+    agent_query: torch.Tensor
+    p3: torch.Tensor
+
+
+#: Trunk fields in the order the perception cache stores them
+TRUNK_FIELDS = ("tokens", "status", "ego_query", "agent_query", "p3")
+
+
+@dataclass(frozen=True)
 class Perception:
     tokens: torch.Tensor
     status: torch.Tensor
     ego_query: torch.Tensor
     agent_query: torch.Tensor
     dense_bev: torch.Tensor
-    agent_states: torch.Tensor
-    agent_logits: torch.Tensor
+    agent_states: torch.Tensor | None
+    agent_logits: torch.Tensor | None
     bev_logits: torch.Tensor | None
 
 
@@ -75,14 +91,29 @@ class SemanticDecoder(nn.Module):
         x = F.relu(self.c5(tokens.transpose(1, 2).reshape(tokens.shape[0], -1, g, g)))
         x = F.relu(self.up1(F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)))
         x = F.relu(self.up2(F.interpolate(x, size=(self.full, self.full), mode="bilinear", align_corners=False)))
-        logits = self.head(x)[:, :, self.full // 2:]           # rows with x >= 0 (the front half)
-        if self.x_flip:
-            logits = logits.flip(2)
-        return F.interpolate(logits, size=self.out_hw, mode="bilinear", align_corners=False)
+        return front_half(self.head(x), self.out_hw, self.x_flip)
+
+
+def front_half(logits: torch.Tensor, out_hw: tuple[int, ...], x_flip: bool = False) -> torch.Tensor:
+    """Full-grid logits (B, C, P, P) (row = x bin over [-32, 32) m) -> (B, C, *out_hw) over x in [0, 32) m:
+    the rows with x >= 0, flipped along x when asked, resized bilinearly."""
+    logits = logits[:, :, logits.shape[2] // 2:]
+    if x_flip:
+        logits = logits.flip(2)
+    return F.interpolate(logits, size=out_hw, mode="bilinear", align_corners=False)
 
 
 class PerceptionModule(nn.Module):
-    def __init__(self, cfg: PlannerConfig):
+    """The TransFuser trunk (backbone, BEV tokens, status token, query decoder), the agent head, and with
+    `dense` / `semantic` CdDrive's dense BEV projection and WoTE's semantic decoder (TransFuser has neither).
+
+    `trunk` is what a TransFuser run trains and CdDrive's CPU recipe freezes; `heads` the rest."""
+
+    #: the submodules of the trunk (what `--init-perception` loads and `freeze_perception` freezes)
+    TRUNK_MODULES = ("backbone", "bev_downscale", "status_encoding", "keyval_embedding", "query_embedding",
+                     "decoder", "agent_head")
+
+    def __init__(self, cfg: PlannerConfig, dense: bool = True, semantic: bool = True):
         super().__init__()
         self.cfg = cfg
         d, g = cfg.d_model, cfg.bev_grid
@@ -95,10 +126,11 @@ class PerceptionModule(nn.Module):
         layer = nn.TransformerDecoderLayer(d, cfg.n_heads, cfg.d_ffn, dropout=0.0, batch_first=True)
         self.decoder = nn.TransformerDecoder(layer, cfg.tf_layers)
         self.agent_head = AgentHead(d, cfg.d_ffn)
-        self.semantic = SemanticDecoder(cfg)
-        self.bev_proj = nn.Sequential(nn.Linear(d + cfg.fpn_channels, d), nn.ReLU(inplace=True), nn.LayerNorm(d))
+        self.semantic = SemanticDecoder(cfg) if semantic else None
+        self.bev_proj = nn.Sequential(nn.Linear(d + cfg.fpn_channels, d), nn.ReLU(inplace=True),
+                                      nn.LayerNorm(d)) if dense else None
 
-    def forward(self, inputs: PlannerInputs, with_semantic: bool = True) -> Perception:
+    def trunk(self, inputs: PlannerInputs) -> Trunk:
         cfg = self.cfg
         g = cfg.bev_grid
         f5, p3 = self.backbone(inputs.camera if cfg.use_camera else None, inputs.lidar)
@@ -109,13 +141,21 @@ class PerceptionModule(nn.Module):
         status = self.status_encoding(inputs.status)                        # (B, D)
         keyval = torch.cat([tok, status[:, None]], dim=1) + self.keyval_embedding
         q = self.decoder(self.query_embedding.expand(b, -1, -1), keyval)    # (B, 1 + A, D)
-        ego_q, agent_q = q[:, :1], q[:, 1:]
-        agent_states, agent_logits = self.agent_head(agent_q)
-        tokens = keyval[:, :-1]                                             # (B, g*g, D)
-        p = p3.shape[-1]
-        up = F.interpolate(tokens.transpose(1, 2).reshape(b, -1, g, g), size=(p, p), mode="bilinear",
-                           align_corners=False)
-        dense = torch.cat([up, p3], dim=1).flatten(2).transpose(1, 2)       # (B, P*P, D + fpn)
-        dense = self.bev_proj(dense).transpose(1, 2).reshape(b, -1, p, p)   # (B, D, P, P)
-        bev = self.semantic(tokens) if with_semantic else None
-        return Perception(tokens, status, ego_q, agent_q, dense, agent_states, agent_logits, bev)
+        return Trunk(keyval[:, :-1], status, q[:, :1], q[:, 1:], p3)
+
+    def heads(self, t: Trunk, with_semantic: bool = True, with_agents: bool = True) -> Perception:
+        """The trunk's outputs -> Perception (dense BEV, agents, semantic map); a cached trunk (frozen
+        perception) skips the agent head (with_agents=False: its loss is a constant)."""
+        g, b, p = self.cfg.bev_grid, t.tokens.shape[0], t.p3.shape[-1]
+        agent_states, agent_logits = self.agent_head(t.agent_query) if with_agents else (None, None)
+        dense = None
+        if self.bev_proj is not None:
+            up = F.interpolate(t.tokens.transpose(1, 2).reshape(b, -1, g, g), size=(p, p), mode="bilinear",
+                               align_corners=False)
+            dense = torch.cat([up, t.p3], dim=1).flatten(2).transpose(1, 2)     # (B, P*P, D + fpn)
+            dense = self.bev_proj(dense).transpose(1, 2).reshape(b, -1, p, p)   # (B, D, P, P)
+        bev = self.semantic(t.tokens) if with_semantic and self.semantic is not None else None
+        return Perception(t.tokens, t.status, t.ego_query, t.agent_query, dense, agent_states, agent_logits, bev)
+
+    def forward(self, inputs: PlannerInputs, with_semantic: bool = True) -> Perception:
+        return self.heads(self.trunk(inputs), with_semantic)

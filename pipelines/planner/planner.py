@@ -6,11 +6,11 @@
 CdDrive: every candidate of the set (vocab, refined or unified; `candidate_set=` overrides the trained one
 for inference-time ablations, `anchors=` plans with a subset of the vocabulary) is scored and the argmax of
 the decision score S is selected. The ego-status MLP returns its one trajectory as a single candidate (no
-sub-scores).
+sub-scores), and so does TransFuser (its regressed trajectory).
 
 What eval checks before planning (from the checkpoint): `benchmark` (the targets' version the sim heads
 learned), `vocab_sha256` (the hash `cache-metrics` / `cache-features` record), `preset`, `kind`
-("cddrive" | "ego-status-mlp"), `uses_camera`, `num_anchors` (K).
+("cddrive" | "ego-status-mlp" | "transfuser"), `uses_camera`, `num_anchors` (K).
 """
 from __future__ import annotations
 
@@ -24,12 +24,12 @@ from ..core.config import layer_config
 from ..features.batch import PlannerInputs
 from .checkpoint import load_checkpoint
 from .config import PlannerConfig
-from .model import CdDrive, ModelOutput, build_model
+from .model import CdDrive, ModelOutput, TransfuserOutput, build_model
 from .output import SOURCE_OTHER, PlanOutput
 from .scorer import decision_score
 
 #: Planner.kind of each model kind (the agent names of `cddrive eval`)
-AGENT_KINDS = {"cddrive": "cddrive", "ego_status_mlp": "ego-status-mlp"}
+AGENT_KINDS = {"cddrive": "cddrive", "ego_status_mlp": "ego-status-mlp", "transfuser": "transfuser"}
 
 
 def select(out: ModelOutput, cfg: PlannerConfig, decision: str | None = None) -> PlanOutput:
@@ -96,7 +96,7 @@ class Planner:
 
     @property
     def uses_camera(self) -> bool:
-        return self.kind == "cddrive" and self.cfg.use_camera
+        return self.kind in ("cddrive", "transfuser") and self.cfg.use_camera
 
     @property
     def num_anchors(self) -> int:
@@ -123,7 +123,8 @@ class Planner:
                 seeds = torch.zeros(inputs.batch_size, dtype=torch.int64)
             out = self.model(inputs, candidate_set=candidate_set, anchors=anchors, noise_seeds=seeds)
             return select(out, self.cfg, decision)
-        traj = self.model(inputs).float()
+        traj = self.model(inputs)
+        traj = (traj.trajectory if isinstance(traj, TransfuserOutput) else traj).float()
         b = traj.shape[0]
         z = torch.zeros(b, 1, device=traj.device)
         return PlanOutput(traj, torch.zeros(b, dtype=torch.long, device=traj.device), traj[:, None],

@@ -120,6 +120,9 @@ class Refiner(nn.Module):
         self.anchor_embedding = nn.Embedding(cfg.vocab_size, d) if cfg.anchor_embedding else None
         if self.anchor_embedding is not None:
             nn.init.normal_(self.anchor_embedding.weight, 0.0, 0.02)
+        # the clean anchor's poses, encoded by one MLP shared by every anchor (D4 "poses")
+        self.anchor_encoder = nn.Sequential(nn.Linear(cfg.num_poses * 3, d), nn.ReLU(inplace=True),
+                                            nn.Linear(d, d)) if cfg.anchor_pose_encoding else None
         self.time_mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
         self.layers = nn.ModuleList(RefinerLayer(cfg) for _ in range(cfg.cascade_stages))
         lo = torch.tensor([cfg.norm_x_m[0], cfg.norm_y_m[0]], dtype=torch.float32)
@@ -150,18 +153,29 @@ class Refiner(nn.Module):
             eps = eps[:, :shape[1]].to(device, dtype)
         return self.hatna(eps) if self.hatna is not None else eps
 
+    def training_noise(self, batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The draws of one training pass, in a fixed order from the global RNG: t (B,) ~ U{0 .. trunc-1}, then
+        the raw noise eps (B, K_vocab, n, 2) of every vocabulary entry (HATNA is applied per refined anchor)."""
+        cfg = self.cfg
+        t = torch.randint(0, cfg.trunc_steps_train, (batch,), device=device)
+        return t, torch.randn(batch, cfg.vocab_size, cfg.num_poses, 2, device=device)
+
     def cascade(self, points: torch.Tensor, t: torch.Tensor, anchors: torch.Tensor, values: list[torch.Tensor],
                 agent_q: torch.Tensor, ego_q: torch.Tensor, anchor_ids: torch.Tensor | None = None
                 ) -> list[torch.Tensor]:
         """One decoder call: noisy points (B, K, n, 2) m, t (B,) -> every stage's (B, K, n, 3).
 
-        anchor_ids: (K,) vocabulary index of each anchor (its learned embedding); None = 0 .. K-1."""
+        anchors (K, n, 3) shared by the batch or (B, K, n, 3) per scene; anchor_ids: (K,) or (B, K) vocabulary
+        index of each anchor (its learned embedding); None = 0 .. K-1."""
         b, k = points.shape[:2]
         q = self.query_encoder(sine_embedding(points).flatten(-2))                  # (B, K, D)
         if self.anchor_embedding is not None:
             q = q + (self.anchor_embedding.weight[:k] if anchor_ids is None else self.anchor_embedding(anchor_ids))
+        if self.anchor_encoder is not None:
+            a = anchors if anchors.dim() == 4 else anchors[None]
+            q = q + self.anchor_encoder(torch.cat([self.norm(a[..., :2]), a[..., 2:] / math.pi], dim=-1).flatten(-2))
         temb = self.time_mlp(timestep_embedding(t, q.shape[-1]))[:, None]           # (B, 1, D)
-        base = anchors[None, :, :, :2].expand(b, -1, -1, -1)
+        base = (anchors if anchors.dim() == 4 else anchors[None]).expand(b, -1, -1, -1)[..., :2]
         ref = points
         outs = []
         for layer, value in zip(self.layers, values):
@@ -176,22 +190,31 @@ class Refiner(nn.Module):
         return [layer.bev.value_proj(dense_bev) for layer in self.layers]
 
     def forward(self, anchors: torch.Tensor, dense_bev: torch.Tensor, agent_q: torch.Tensor, ego_q: torch.Tensor,
-                anchor_ids: torch.Tensor | None = None, noise_seeds: torch.Tensor | None = None) -> list[torch.Tensor]:
-        """anchors (K, n, 3) -> list over cascade stages of (B, K, n, 3); training mode: one noised pass,
-        eval mode: the truncated DDIM chain (only the last call's stages are returned). anchor_ids (K,): the
-        vocabulary indices of `anchors` when they are a subset of the vocabulary (None: all, in order);
-        noise_seeds (B,): per-scene seeds of the test-time noise (None: the global RNG)."""
+                anchor_ids: torch.Tensor | None = None, noise_seeds: torch.Tensor | None = None,
+                train_noise: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[torch.Tensor]:
+        """anchors (K, n, 3) (or (B, K, n, 3) per scene, in training) -> list over cascade stages of
+        (B, K, n, 3); training mode: one noised pass, eval mode: the truncated DDIM chain (only the last
+        call's stages are returned). anchor_ids (K,) or (B, K): the vocabulary indices of `anchors` when they
+        are a subset of the vocabulary (None: all, in order); noise_seeds (B,): per-scene seeds of the
+        test-time noise (None: the global RNG); train_noise: `training_noise`'s (t, eps) (None: drawn here)."""
         cfg = self.cfg
         b = dense_bev.shape[0]
         values = self.values(dense_bev)
-        x0 = self.norm(anchors[..., :2])[None].expand(b, -1, -1, -1)                 # (B, K, n, 2)
+        x0 = self.norm(anchors[..., :2])
+        x0 = (x0 if x0.dim() == 4 else x0[None]).expand(b, -1, -1, -1)              # (B, K, n, 2)
         dev = dense_bev.device
         if cfg.refiner == "regression":
-            return self.cascade(anchors[None, :, :, :2].expand(b, -1, -1, -1), torch.zeros(b, device=dev, dtype=torch.long),
+            clean = (anchors if anchors.dim() == 4 else anchors[None]).expand(b, -1, -1, -1)[..., :2]
+            return self.cascade(clean, torch.zeros(b, device=dev, dtype=torch.long),
                                 anchors, values, agent_q, ego_q, anchor_ids)
         if self.training:
-            t = torch.randint(0, cfg.trunc_steps_train, (b,), device=dev)
-            x_t = self.ddim.add_noise(x0, self.noise(x0.shape, dev, x0.dtype), t).clamp(-1, 1)
+            t, eps = train_noise if train_noise is not None else self.training_noise(b, dev)
+            if anchor_ids is not None:
+                ids = anchor_ids if anchor_ids.dim() == 2 else anchor_ids[None].expand(b, -1)
+                eps = torch.gather(eps, 1, ids[..., None, None].expand(-1, -1, *eps.shape[2:]))
+            eps = eps[:, :x0.shape[1]].to(x0.dtype)
+            eps = self.hatna(eps) if self.hatna is not None else eps
+            x_t = self.ddim.add_noise(x0, eps, t).clamp(-1, 1)
             return self.cascade(self.denorm(x_t), t, anchors, values, agent_q, ego_q, anchor_ids)
         steps = truncated_timesteps(cfg.trunc_step_infer, cfg.infer_steps)
         t0 = torch.full((b,), steps[0], device=dev, dtype=torch.long)

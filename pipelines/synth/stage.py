@@ -64,7 +64,7 @@ logger = logging.getLogger(__name__)
 
 STAGE = "synth"
 DATA_SPLIT = "synth"
-SPLIT_NAMES = ("synth_train", "synth_test", "synth_navtrain", "synth_navtest")
+SPLIT_NAMES = ("synth_train", "synth_test", "synth_fit", "synth_val", "synth_navtrain", "synth_navtest")
 SITUATIONS_CSV = "situations.csv"
 SITUATIONS_PARQUET = "scene_situations.parquet"
 PROGRESS_DIR = ".synth_progress"
@@ -80,7 +80,9 @@ class SynthConfig:
     logs: number of logs; frames_per_log: 2 Hz frames per log (>= 14 for one NAVSIM scene);
     maps: how many of the four cities the logs are spread over (all four maps are always written);
     seed: the world seed; lidar: write LiDAR sweeps; cameras: which camera images to render (none,
-    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test; nav_splits: also
+    front = CAM_L0/F0/R0, all = the 8); test_fraction: share of logs in synth_test; val_fraction: share of
+    the synth_train logs that also form synth_val, the validation split for choices tuned on a world, with
+    synth_fit = synth_train without them (what such a run trains on; 0 writes neither); nav_splits: also
     select synth_navtrain / synth_navtest the way NAVSIM selected navtrain / navtest (v1 PDMS of every
     window, about 0.1 s per window); camera_frames: "history" renders the images of the frames that are a
     history frame of some scene window (4 history + 10 future frames: all but a log's last 10, which are only
@@ -95,6 +97,7 @@ class SynthConfig:
     lidar: bool = True
     cameras: str = "front"
     test_fraction: float = 0.2
+    val_fraction: float = 0.0
     nav_splits: bool = True
     camera_frames: str = "history"
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -110,6 +113,8 @@ class SynthConfig:
             raise ConfigError(f"maps = {self.maps}", expected=f"1..{len(MAP_LOCATIONS)} (the nuPlan cities)")
         if not 0.0 <= self.test_fraction < 1.0:
             raise ConfigError(f"test_fraction = {self.test_fraction}", expected="in [0, 1)")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"val_fraction = {self.val_fraction}", expected="in [0, 1) (a share of synth_train)")
         camera_names(self.cameras)
         if self.camera_frames not in CAMERA_FRAMES:
             raise ConfigError(f"camera_frames = {self.camera_frames!r}", expected=f"one of {CAMERA_FRAMES}",
@@ -344,7 +349,11 @@ def generate_world(config: SynthConfig, root: str | Path, executor: ExecutorConf
     rows.sort(key=lambda r: r["log_name"])
     train, test = split_logs([r["log_name"] for r in rows], config.test_fraction)
     splits_dir = root / "splits"
-    for name, logs in (("synth_train", train), ("synth_test", test)):
+    named = [("synth_train", train), ("synth_test", test)]
+    fit, val = split_logs(train, config.val_fraction)
+    if val:
+        named += [("synth_fit", fit), ("synth_val", val)]
+    for name, logs in named:
         write_split(splits_dir, name, DATA_SPLIT, WINDOWS.replace(log_names=tuple(logs)))
     nav = {}
     if config.nav_splits and rows:
@@ -357,7 +366,7 @@ def generate_world(config: SynthConfig, root: str | Path, executor: ExecutorConf
     commands = np.sum([r["commands"] for r in rows], axis=0).tolist() if rows else [0, 0, 0, 0]
     counts = {"logs": len(rows), "frames": int(sum(r["frames"] for r in rows)),
               "points": int(sum(r["points"] for r in rows)), "images": int(sum(r["images"] for r in rows)),
-              "train_logs": len(train), "test_logs": len(test), "scenes": len(per_scene), **nav,
+              "train_logs": len(train), "test_logs": len(test), "val_logs": len(val), "scenes": len(per_scene), **nav,
               "failed": len(failures), "commands_left_straight_right_unknown": commands,
               "situation_shares": shares}
     write_manifest(root, STAGE, config, inputs={}, dims={"data_split": DATA_SPLIT, "frame_interval_s": 0.5,

@@ -43,6 +43,12 @@ class TrainConfig:
         max_steps: stop after this many optimiser steps (None = the whole schedule), e.g. for smoke tests.
         image_weights: an ImageNet ResNet-34 state dict (torchvision / timm names) for the image branch.
         torch_threads: intra-op threads per process (0 = torch's default).
+        init_perception: a `cddrive train` run (directory or .pt) whose perception trunk initialises this
+            model's (a TransFuser run: its ego query was trained to carry the ego's future); its trunk sizes,
+            vocabulary and training store must be this run's.
+        freeze_perception: the trunk does not learn (CdDrive only; needs init_perception). With
+            cache_perception its outputs are computed once per training scene (perception_cache.py) under
+            perception_cache (None: `<training store>/perception/`), keyed by the trunk's weights and the store.
     """
 
     preset: str = "paper"
@@ -69,6 +75,10 @@ class TrainConfig:
     max_steps: int | None = None
     image_weights: str | None = None
     torch_threads: int = 0
+    init_perception: str | None = None
+    freeze_perception: bool = False
+    cache_perception: bool = True
+    perception_cache: str | None = None
 
     def __post_init__(self) -> None:
         for name, allowed in (("sim_targets", SIM_TARGETS), ("device", DEVICES), ("precision", PRECISIONS)):
@@ -80,6 +90,11 @@ class TrainConfig:
         if self.lr <= 0 or self.warmup_epochs < 0 or self.warmup_epochs > self.epochs:
             raise ConfigError(f"train.lr = {self.lr}, warmup_epochs = {self.warmup_epochs}",
                               expected="lr > 0 and 0 <= warmup_epochs <= epochs")
+        if self.freeze_perception and (self.model.kind != "cddrive" or not self.init_perception):
+            raise ConfigError("freeze_perception without a trained trunk to freeze",
+                              expected="a CdDrive model with init_perception = a trained run",
+                              fix="pass --init-perception RUN (e.g. a `--preset transfuser-small` run), or drop "
+                                  "--freeze-perception")
         if self.sim_targets == "vocab+refined" and self.model.kind != "cddrive":
             raise ConfigError("sim_targets = 'vocab+refined' needs the CdDrive model", fix="use sim_targets = 'vocab'")
 

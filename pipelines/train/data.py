@@ -63,13 +63,15 @@ def collate_batches(items: Sequence[FeatureBatch]) -> FeatureBatch:
 
 
 def load_feature_data(features: str | Path | None, val_features: str | Path | None,
-                      vocabulary: np.ndarray | None = None) -> TrainData:
+                      vocabulary: np.ndarray | None = None, cameras: bool | None = None) -> TrainData:
     """TrainData from `cddrive cache-features` stores (training split and held-out validation split).
 
     Args:
         features, val_features: store directories (val may be None: no validation).
         vocabulary: (K, n, 3) the anchors (the CLI loads the file the store's manifest names); its hash must
             be the one the store records.
+        cameras: decode the camera input (None: where the stores have it; False for models without an image
+            branch, which then skip the JPEG decoding).
     Raises:
         MissingDataError: no store given, or a build without the feature-store reader.
         ManifestMismatchError: the stores or the vocabulary do not belong together.
@@ -87,8 +89,8 @@ def load_feature_data(features: str | Path | None, val_features: str | Path | No
         raise MissingDataError(f"cannot read the feature store {features}: this build has no feature-store reader",
                                fix="install a cddrive that includes `cddrive cache-features`, or use --toy-scenes N") \
             from None
-    train = FeatureDataset(features)
-    val = FeatureDataset(val_features) if val_features is not None else None
+    train = FeatureDataset(features, cameras=cameras)
+    val = FeatureDataset(val_features, cameras=cameras) if val_features is not None else None
     dims = train.manifest.dims
     subscores = TARGET_SUBSCORES.get(str(dims.get("benchmark")), ())
     if not train.metric_names or not set(train.metric_names) <= set(subscores):
@@ -120,4 +122,4 @@ def load_feature_data(features: str | Path | None, val_features: str | Path | No
     if val is not None:
         hashes["val_features"] = val.manifest.config_hash
     return TrainData(train, val, collate_features, vocabulary, tuple(train.metric_names), str(dims["benchmark"]),
-                     0.5, train.has_cameras, hashes, metric_cache)
+                     0.5, train.load_cameras, hashes, metric_cache)

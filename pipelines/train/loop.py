@@ -14,6 +14,7 @@ a second Ctrl-C interrupts at once. Resuming (same config, same data) continues 
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -35,8 +36,8 @@ from ..core.atomic import write_json_atomic
 from ..core.config import config_to_dict
 from ..core.errors import CddriveError, ConfigError, MissingDataError
 from ..core.manifest import write_manifest
-from ..planner.losses import compute_losses, ego_mlp_loss
-from ..planner.model import CdDrive, build_model
+from ..planner.losses import compute_losses, ego_mlp_loss, transfuser_losses
+from ..planner.model import CdDrive, TransfuserOutput, TransfuserPlanner, build_model
 from ..planner.planner import select
 from ..planner.resnet import load_imagenet_weights
 from .checkpoint import LAST, check_resumable, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -44,6 +45,7 @@ from .config import TrainConfig
 from .data import TrainData, vocabulary_hash
 from .distributed import DistContext, all_true, barrier, broadcast_buffers, init_distributed
 from .logging import MetricsLog
+from .perception_cache import CachedBatch, CachedDataset, collate_cached, freeze_trunk, load_trunk, perception_cache
 from .validation import ValidationAccumulator
 
 logger = logging.getLogger(__name__)
@@ -51,7 +53,7 @@ STAGE = "train"
 #: fields that do not change what is learned: a resumed run may change them
 RUN_ONLY_FIELDS = ("device", "num_workers", "online_workers", "log_every_steps", "plot_every_epochs", "max_steps",
                    "keep_epoch_checkpoints", "torch_threads", "val_every_epochs", "val_max_scenes", "image_weights",
-                   "metric_cache")
+                   "metric_cache", "cache_perception", "perception_cache")
 
 
 class NonFiniteLossError(CddriveError):
@@ -113,7 +115,7 @@ def resolve_model(cfg: TrainConfig, data: TrainData) -> TrainConfig:
                           fix="set one weight per sub-score, or leave metric_weights empty for the paper's")
     model = replace(cfg.model, vocab_size=k, num_poses=n, interval_s=float(data.interval_s),
                     metric_names=tuple(data.metric_names))
-    if model.kind == "cddrive" and model.use_camera and not data.has_camera:
+    if model.kind in ("cddrive", "transfuser") and model.use_camera and not data.has_camera:
         raise ConfigError("the model has an image branch but the features have no camera tensors",
                           fix="set model.use_camera = false (the LiDAR-only variant) or cache features with cameras")
     return replace(cfg, model=model)
@@ -202,7 +204,8 @@ def validate(model: torch.nn.Module, data: TrainData, cfg: TrainConfig, device: 
                         plan.sub_scores[:, :k] if has_vocab else None, plan.score[:, :k] if has_vocab else None,
                         t.pdm, t.pdm_valid)
             else:
-                pred = model(batch.inputs).float()
+                pred = model(batch.inputs)
+                pred = (pred.trajectory if isinstance(pred, TransfuserOutput) else pred).float()
                 acc.add(vocab_b, None, pred, t.trajectory, None, None, t.pdm, t.pdm_valid)
     model.train(was_training)
     if world > 1:
@@ -260,11 +263,17 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
     random.seed(cfg.seed + ctx.rank)
     model = build_model(cfg.model, torch.from_numpy(np.asarray(data.vocabulary, np.float32))).to(device)
     if cfg.image_weights and ckpt is None:
-        if not isinstance(model, CdDrive) or model.perception.backbone.image_encoder is None:
+        if not hasattr(model, "perception") or model.perception.backbone.image_encoder is None:
             raise ConfigError("--image-weights given but the model has no image branch",
                               fix="drop --image-weights, or train with model.use_camera = true")
         load_imagenet_weights(model.perception.backbone.image_encoder, cfg.image_weights)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    init_info = None
+    if cfg.init_perception and ckpt is None:
+        init_info = load_trunk(model, cfg.init_perception, cfg.model, vhash, data.manifest_hashes.get("train_features"))
+    if cfg.freeze_perception:
+        freeze_trunk(model)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg, steps_per_epoch))
     start_epoch, start_batch, step = 0, 0, 0
     if ckpt is not None:
@@ -273,6 +282,9 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
         sched.load_state_dict(ckpt["state"]["scheduler"])
         start_epoch, start_batch, step = (ckpt["position"][k] for k in ("epoch", "batch", "step"))
         set_rng_state(ckpt["rng"][ctx.rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+    train_set, collate, cache_info = data.train, data.collate, None
+    if cfg.freeze_perception and cfg.cache_perception:
+        train_set, collate, cache_info = _cached_training_set(model, data, cfg, device, ctx, progress)
     ddp = model
     if ctx.distributed:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -282,7 +294,12 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
         out_dir.mkdir(parents=True, exist_ok=True)
         log.truncate_after(step)
         write_json_atomic(out_dir / "config.json", config_to_dict(cfg))
-        write_manifest(out_dir, STAGE, cfg, inputs=dict(data.manifest_hashes),
+        inputs = dict(data.manifest_hashes)
+        if init_info is not None:
+            inputs["init_perception"] = init_info
+        if cache_info is not None:
+            inputs["perception_cache"] = cache_info
+        write_manifest(out_dir, STAGE, cfg, inputs=inputs,
                        dims={"K": cfg.model.vocab_size, "n": cfg.model.num_poses, "interval_s": cfg.model.interval_s,
                              "benchmark": data.benchmark, "metric_names": list(data.metric_names),
                              "vocab_sha256": vhash, "world_size": ctx.world_size},
@@ -338,7 +355,7 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
             mine = [b[ctx.rank * per_rank:(ctx.rank + 1) * per_rank] or b[:1] for b in batches]
             first = start_batch if epoch == start_epoch else 0
             # its own generator: creating the iterator must not draw from the global RNG (resume equality)
-            loader = DataLoader(data.train, batch_sampler=mine[first:], collate_fn=data.collate,
+            loader = DataLoader(train_set, batch_sampler=mine[first:], collate_fn=collate,
                                 num_workers=cfg.num_workers, persistent_workers=False,
                                 pin_memory=device.type == "cuda",
                                 generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
@@ -353,8 +370,11 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
                 batch = batch.to(device, non_blocking=True)
                 with _autocast(cfg, device):
                     hook = (lambda sel, idx: online.submit(batch.tokens, sel)) if online is not None else None
-                    out = ddp(batch.inputs, batch.targets, refined_hook=hook)
-                    if isinstance(model, CdDrive):
+                    extra = {"trunk": batch.trunk} if isinstance(batch, CachedBatch) else {}
+                    out = ddp(batch.inputs, batch.targets, refined_hook=hook, **extra)
+                    if isinstance(model, TransfuserPlanner):
+                        terms = transfuser_losses(out, batch.targets, cfg.model)
+                    elif isinstance(model, CdDrive):
                         rt = rv = None
                         if out.hook_result is not None:
                             rt, rv = out.hook_result.result()
@@ -414,6 +434,43 @@ def train(cfg: TrainConfig, data: TrainData, out_dir: str | Path, *, resume: boo
         if online is not None:
             online.close()
     return _result(out_dir, ckpt_path, step, epoch, interrupted, samples, train_time, last_val, cfg, log)
+
+
+def _cached_training_set(model, data: TrainData, cfg: TrainConfig, device, ctx: DistContext, progress: TrainProgress):
+    """(dataset, collate, manifest info) of training on the cached trunk: the main process builds the cache
+    (once per trunk and store), the others open it after the barrier."""
+    store_dir = getattr(data.train, "store_dir", None)
+    tokens = list(getattr(data.train, "tokens", None) or [str(i) for i in range(len(data.train))])
+    store_hash = data.manifest_hashes.get("train_features", "")
+    if cfg.perception_cache:
+        root = Path(cfg.perception_cache)
+    elif store_dir is not None:
+        root = Path(store_dir) / "perception"
+    else:
+        raise ConfigError("cache_perception: the training data has no store directory to cache beside",
+                          fix="set perception_cache = DIR, or cache_perception = false")
+    cache = None
+    if ctx.is_main:
+        progress.start(len(tokens), "perception cache")
+        done = [0]
+
+        def step(i: int, n: int) -> None:
+            progress.advance(i - done[0])
+            done[0] = i
+
+        try:
+            cache = perception_cache(model, data.train, data.collate, tokens, store_hash, root, device=device,
+                                     progress=step)
+        finally:
+            progress.stop()
+    barrier(ctx)
+    if cache is None:
+        cache = perception_cache(model, data.train, data.collate, tokens, store_hash, root, build=False)
+    base = data.train
+    if store_dir is not None and getattr(base, "load_cameras", False):  # the cached trunk replaces the images
+        base = type(base)(store_dir, tokens=tokens, cameras=False)
+    info = {"directory": str(cache.directory), "key": cache.key}
+    return CachedDataset(base, cache), functools.partial(collate_cached, base_collate=data.collate), info
 
 
 def _result(out_dir, ckpt_path, step, epoch, interrupted, samples, train_time, last_val, cfg, log) -> TrainResult:
