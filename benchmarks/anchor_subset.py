@@ -50,7 +50,7 @@ def main() -> None:
             p = model.perception.heads(trunk, with_semantic=False, with_agents=False)
             gt = b.targets.trajectory
             t0 = time.perf_counter()
-            stages = model.refiner(model.vocabulary, p.dense_bev, p.agent_query, p.ego_query)
+            stages = model.refiner(model.vocabulary, p.dense_bev, p.agent_query, p.ego_query, status=p.status)
             t_full += time.perf_counter() - t0
             winner = trajectory_distance(stages[-1], gt[:, None]).argmin(1)                       # (B,)
             order = trajectory_distance(model.vocabulary[None], gt[:, None]).argsort(1)          # (B, K)
@@ -63,7 +63,8 @@ def main() -> None:
             ids = torch.arange(m)[None].expand(len(b.tokens), m)
             t0 = time.perf_counter()
             for _ in range(3):
-                model.refiner(model.vocabulary[ids], p.dense_bev, p.agent_query, p.ego_query, anchor_ids=ids)
+                model.refiner(model.vocabulary[ids], p.dense_bev, p.agent_query, p.ego_query, anchor_ids=ids,
+                              status=p.status)
             cost[m] = (time.perf_counter() - t0) / 3
     rank = np.asarray(rank)
     full = t_full / max(1, (n + a.batch - 1) // a.batch)

@@ -44,6 +44,9 @@ class PlannerConfig:
         anchor_pose_encoding: also an MLP encoding of the clean anchor's poses (n x 3, normalised), shared by
             every anchor (D4 "poses"): the query then knows its anchor exactly whatever the noise, so a
             residual that depends on the anchor is learned from every scene, not only by that anchor's rows.
+        refiner_status_key: the refiner's ego cross-attention reads the ego-status token (Linear(8 -> D) of the
+            status, the perception's) beside the ego query: the status predicts the residual to the nearest
+            anchor linearly (benchmarks/refiner_probe.py), which a TransFuser ego query carries only in part.
         bev_semantic_stride: decode the BEV maps at 1/stride of the target resolution and compare them with
             the target pixels at the centres of stride x stride blocks (1 = full 128 x 256; CPU presets use 4).
     HATNA [paper]: hatna on/off, kernel size 5, sigma (not in the paper: 1.0), alpha 1, eps 1e-6, gain.
@@ -107,6 +110,7 @@ class PlannerConfig:
     norm_y_m: tuple[float, ...] = (-20.0, 26.0)
     anchor_embedding: bool = True
     anchor_pose_encoding: bool = False
+    refiner_status_key: bool = False
     refiner_dropout: float = 0.1
     # ---- HATNA
     hatna: bool = True

@@ -174,7 +174,7 @@ class CdDrive(nn.Module):
             key_r = _subset_key(b, k, cfg.scorer_train_refined, dev)
             refined_ids = _refined_anchors(d_vocab, key_r, cfg.train_anchors, cfg.scorer_train_refined)
             stages = self.refiner(self.vocabulary[refined_ids], p.dense_bev, p.agent_query, p.ego_query,
-                                  anchor_ids=refined_ids, train_noise=noise)
+                                  anchor_ids=refined_ids, train_noise=noise, status=p.status)
             refined = stages[-1].detach()                                                   # (B, R, n, 3)
             idx_v = _subset(key_v, cfg.scorer_train_vocab, [targets.future_anchor, d_vocab.argmin(1)], k)
             winner = refined_ids.gather(1, trajectory_distance(refined, gt).argmin(1, keepdim=True))[:, 0]
@@ -182,7 +182,7 @@ class CdDrive(nn.Module):
             col_r = (refined_ids[:, None, :] == idx_r[..., None]).float().argmax(-1)        # their columns
         else:
             stages = self.refiner(vocabulary, p.dense_bev, p.agent_query, p.ego_query, anchor_ids=anchors,
-                                  noise_seeds=noise_seeds)
+                                  noise_seeds=noise_seeds, status=p.status)
             refined = stages[-1].detach()
             idx_v = idx_r = col_r = torch.arange(k, device=dev).expand(b, k)
         parts, sources, anchor_cols = [], [], []

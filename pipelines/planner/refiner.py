@@ -96,7 +96,8 @@ class RefinerLayer(nn.Module):
         self.heading = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, cfg.num_poses))
 
     def forward(self, q, points, value, agent_q, ego_q, temb, half_extent_m):
-        """-> (delta xy (B, K, n, 2), heading (B, K, n))."""
+        """ego_q (B, E, D): the ego query, with the ego-status token when `refiner_status_key` (E = 2)
+        -> (delta xy (B, K, n, 2), heading (B, K, n))."""
         f = self.bev(q, points, value, half_extent_m)
         f = self.norm1(f + self.drop1(self.agent_attn(f, agent_q, agent_q, need_weights=False)[0]))
         f = self.norm2(f + self.drop2(self.ego_attn(f, ego_q, ego_q, need_weights=False)[0]))
@@ -191,14 +192,21 @@ class Refiner(nn.Module):
 
     def forward(self, anchors: torch.Tensor, dense_bev: torch.Tensor, agent_q: torch.Tensor, ego_q: torch.Tensor,
                 anchor_ids: torch.Tensor | None = None, noise_seeds: torch.Tensor | None = None,
-                train_noise: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[torch.Tensor]:
+                train_noise: tuple[torch.Tensor, torch.Tensor] | None = None,
+                status: torch.Tensor | None = None) -> list[torch.Tensor]:
         """anchors (K, n, 3) (or (B, K, n, 3) per scene, in training) -> list over cascade stages of
         (B, K, n, 3); training mode: one noised pass, eval mode: the truncated DDIM chain (only the last
         call's stages are returned). anchor_ids (K,) or (B, K): the vocabulary indices of `anchors` when they
         are a subset of the vocabulary (None: all, in order); noise_seeds (B,): per-scene seeds of the
-        test-time noise (None: the global RNG); train_noise: `training_noise`'s (t, eps) (None: drawn here)."""
+        test-time noise (None: the global RNG); train_noise: `training_noise`'s (t, eps) (None: drawn here);
+        status (B, D): the perception's ego-status token, a second key of the ego cross-attention when
+        `refiner_status_key` (required then)."""
         cfg = self.cfg
         b = dense_bev.shape[0]
+        if cfg.refiner_status_key:
+            if status is None:
+                raise ValueError("refiner_status_key: the refiner needs the ego-status token")
+            ego_q = torch.cat([ego_q, status[:, None]], dim=1)                      # (B, 2, D)
         values = self.values(dense_bev)
         x0 = self.norm(anchors[..., :2])
         x0 = (x0 if x0.dim() == 4 else x0[None]).expand(b, -1, -1, -1)              # (B, K, n, 2)

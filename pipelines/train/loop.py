@@ -45,7 +45,8 @@ from .config import TrainConfig
 from .data import TrainData, vocabulary_hash
 from .distributed import DistContext, all_true, barrier, broadcast_buffers, init_distributed
 from .logging import MetricsLog
-from .perception_cache import CachedBatch, CachedDataset, collate_cached, freeze_trunk, load_trunk, perception_cache
+from .perception_cache import (CachedBatch, CachedDataset, cache_directory, collate_cached, freeze_trunk, is_built,
+                               load_trunk, perception_cache)
 from .validation import ValidationAccumulator
 
 logger = logging.getLogger(__name__)
@@ -451,7 +452,9 @@ def _cached_training_set(model, data: TrainData, cfg: TrainConfig, device, ctx: 
                           fix="set perception_cache = DIR, or cache_perception = false")
     cache = None
     if ctx.is_main:
-        progress.start(len(tokens), "perception cache")
+        building = not is_built(cache_directory(model, store_hash, tokens, root))
+        if building:
+            progress.start(len(tokens), "perception cache")
         done = [0]
 
         def step(i: int, n: int) -> None:
@@ -462,7 +465,8 @@ def _cached_training_set(model, data: TrainData, cfg: TrainConfig, device, ctx: 
             cache = perception_cache(model, data.train, data.collate, tokens, store_hash, root, device=device,
                                      progress=step)
         finally:
-            progress.stop()
+            if building:
+                progress.stop()
     barrier(ctx)
     if cache is None:
         cache = perception_cache(model, data.train, data.collate, tokens, store_hash, root, build=False)

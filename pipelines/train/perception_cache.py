@@ -227,16 +227,26 @@ def perception_cache(model: torch.nn.Module, dataset: Dataset, collate: Callable
 
     build=False (processes other than the main one) only opens it."""
     sha = trunk_hash(model)
-    key = cache_key(sha, store_hash, tokens)
-    directory = Path(root) / key
-    if build and not (directory / "manifest.json").is_file():
+    directory = cache_directory(model, store_hash, tokens, root)
+    key = directory.name
+    if build and not is_built(directory):
         log.info("perception cache: computing the frozen trunk of %d scenes -> %s", len(tokens), directory)
         build_cache(model.perception, dataset, collate, directory, key,
                     {"trunk_sha256": sha, "store_hash": store_hash, "tokens_sha256": _tokens_hash(tokens)},
                     device=device, progress=progress)
-    if not (directory / "manifest.json").is_file():
+    if not is_built(directory):
         raise MissingDataError(f"no perception cache at {directory}", fix="let the main process build it first")
     return open_cache(directory, key, tokens)
+
+
+def is_built(directory: str | Path) -> bool:
+    """Whether a cache directory is in place (it appears only once complete)."""
+    return (Path(directory) / "manifest.json").is_file()
+
+
+def cache_directory(model: torch.nn.Module, store_hash: str, tokens: Sequence[str], root: str | Path) -> Path:
+    """Where `perception_cache` keeps the cache of this model's trunk and this store."""
+    return Path(root) / cache_key(trunk_hash(model), store_hash, tokens)
 
 
 @dataclass(frozen=True)

@@ -50,11 +50,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "model": {**CPU_PERCEPTION, "kind": "transfuser", "use_camera": True},
     },
     "cddrive-cpu": {
-        "preset": "cddrive-cpu", "epochs": 20, "warmup_epochs": 1.0, "batch_size": 32, "lr": 5e-4, "num_workers": 1,
+        "preset": "cddrive-cpu", "epochs": 20, "warmup_epochs": 1.0, "batch_size": 64, "lr": 2e-3, "num_workers": 1,
         "val_max_scenes": 256, "freeze_perception": True,
         "model": {
             **CPU_PERCEPTION, "use_camera": True, "wm_ffn": 128, "score_hidden": 64, "scorer_train_vocab": 16,
             "scorer_train_refined": 16, "train_anchors": 32, "refiner_dropout": 0.0, "wm_dropout": 0.0,
+            "anchor_pose_encoding": True, "refiner_status_key": True,
         },
     },
     "ego-status-mlp": {
