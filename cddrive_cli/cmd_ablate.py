@@ -10,14 +10,13 @@ from pipelines.core.config import read_toml
 from pipelines.core.errors import ConfigError
 from pipelines.core.executors import ExecutorConfig
 from pipelines.evaluate.ablate import ablate_config, run_ablate
-from pipelines.evaluate.tables import display_rows, table_note
 from pipelines.pdm.stages import MetricCacheStageConfig, default_cache_dir
 from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.vocabulary import load_vocabulary
 
 from . import options as opt
-from .console import RichProgress, handle_errors, out, render_table
+from .console import RichProgress, handle_errors, out, print_metric_table
 
 app = typer.Typer()
 
@@ -50,9 +49,8 @@ def ablate_cmd(
     result = run_ablate(cfg, split, paths.maps_root, out_dir, vocabulary=vocabulary, cache_dir=cache_dir,
                         executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
                         progress=RichProgress(unit="scenes"))
-    for table in result.tables.values():
-        render_table(table.title, list(table.label_columns) + list(table.value_columns), display_rows(table))
-        out.print(table_note(table))
+    for name, table in result.tables.items():
+        print_metric_table(table, full_table=result.paths.get(name))
     for m in result.missing_tables:
         out.print(f"[yellow]left out[/]: {m}")
     out.print(f"trained {len(result.trained)}, evaluated {len(result.evaluated)}, reused {len(result.skipped)}")

@@ -12,14 +12,13 @@ from pipelines.core.executors import ExecutorConfig
 from pipelines.evaluate.agents import AGENT_NAMES
 from pipelines.evaluate.loop import EvalConfig, EvalResult, run_eval
 from pipelines.evaluate.sources import AgentSpec, build_agent, open_feature_source
-from pipelines.evaluate.tables import display_rows, table_note
 from pipelines.pdm.stages import MetricCacheStageConfig, default_cache_dir
 from pipelines.scenes.filters import resolve_split
 from pipelines.scenes.paths import DataPaths
 from vocab.vocabulary import load_vocabulary
 
 from . import options as opt
-from .console import RichProgress, handle_errors, out, print_failures, render_table
+from .console import RichProgress, handle_errors, out, print_failures, print_metric_table
 
 app = typer.Typer()
 
@@ -100,9 +99,7 @@ def eval_cmd(
 def render_result(result: EvalResult) -> None:
     """Print an eval run's table, invalid scenes, failures, timing and output paths (shared with ablate)."""
     if result.table is not None:
-        t = result.table
-        render_table(t.title, list(t.label_columns) + list(t.value_columns), display_rows(t))
-        out.print(table_note(t))
+        print_metric_table(result.table, full_table=result.paths.get("table_md"))
     print_failures(result.failures, result.paths.get("failures"))
     per_plan = result.plan_s / max(result.n_planned, 1)
     per_score = result.score_s / max(result.n_planned, 1)

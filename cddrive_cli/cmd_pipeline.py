@@ -27,7 +27,6 @@ from pipelines.core.manifest import read_manifest
 from pipelines.evaluate.compare import EVAL_DONE, compare_agents
 from pipelines.evaluate.loop import EvalConfig
 from pipelines.evaluate.sources import AgentSpec, open_feature_source
-from pipelines.evaluate.tables import display_rows, table_note
 from pipelines.features.config import FeatureConfig
 from pipelines.features.stage import FeatureStageConfig, cache_features
 from pipelines.pdm.stages import MetricCacheStageConfig, cache_metrics
@@ -40,7 +39,7 @@ from vocab.extract import ExtractConfig, run_extract
 
 from .cmd_build_vocab import render_build_vocab
 from .cmd_cache_metrics import render_targets
-from .console import RichProgress, err, exit_on_failures, handle_errors, out, print_failures, render_table
+from .console import RichProgress, err, exit_on_failures, handle_errors, out, print_failures, print_metric_table
 
 STAGES = ("synth", "extract", "build-vocab", "cache-metrics", "cache-features", "train", "eval")
 #: the agents the eval stage can run from the pipeline's own outputs
@@ -249,9 +248,7 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
                             features=lambda: open_feature_source(stores["test"]),
                             features_path=str(stores["test"]), vocabulary=built.vocabulary.poses,
                             executor=executor, progress=RichProgress(unit="scenes"))
-    t = result.table
-    render_table(t.title, list(t.label_columns) + list(t.value_columns), display_rows(t))
-    out.print(table_note(t))
+    print_metric_table(result.table, full_table=result.paths[1])
     if result.reused:
         out.print(f"reused finished evaluations: {', '.join(result.reused)}")
     out.print(f"table: {result.paths[1]} (also .csv, .tex); per-agent outputs under {eval_dir}")

@@ -22,15 +22,18 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.logging import RichHandler
 from rich.markup import escape
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress as RichProgressBar, TextColumn,
                            TimeElapsedColumn, TimeRemainingColumn)
 from rich.table import Table
+from rich.text import Text
 
 from pipelines.core.errors import CddriveError
 from pipelines.core.failures import FailureBudget
+from pipelines.evaluate.tables import Table as MetricTable, display_rows, table_blocks, table_note
 
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
@@ -190,6 +193,82 @@ def render_table(title: str, columns: Sequence[str], rows: Iterable[Sequence[Any
         lines = ["| " + " | ".join(map(str, columns)) + " |", "|" + "---|" * len(columns)]
         lines += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
         Path(markdown_path).write_text(f"### {title}\n\n" + "\n".join(lines) + "\n")
+
+
+#: the layouts of `print_metric_table`, widest first
+FULL, COMPACT, BLOCKS = "full", "compact", "blocks"
+_MEASURE_WIDTH = 100_000   # wide enough that rich measures a table's natural (unwrapped) width
+
+
+def print_metric_table(table: MetricTable, *, full_table: str | Path | None = None,
+                       console: Console | None = None) -> str:
+    """Print one of the paper's tables (eval, ablate, pipeline) and its note, fitted to the console's width.
+
+    The widest layout that fits the width is printed, so no row label is ever cut and each row keeps one
+    line (the blocks excepted):
+      full     every value with its interval (and seed spread), as table.md has it;
+      compact  the values alone, then a line naming `full_table` (the .md written) for the intervals;
+      blocks   one block per row: its labels, then 'NC 98.7 [98.5, 98.9]' items wrapped to the width.
+    The width is the console's: rich honours COLUMNS, and piped output (CI, log files) is 80 columns. The
+    files written (`pipelines.evaluate.tables.write_table`) always keep the full layout.
+
+    Args:
+        full_table: the table's Markdown file, named when the intervals are left out.
+        console: where to print [stdout's console].
+    Returns:
+        the layout printed: "full", "compact" or "blocks".
+    """
+    console = out if console is None else console
+    layout = metric_table_layout(table, console.width, console)
+    if layout == BLOCKS:
+        console.print(Text(table.title, style="italic"), soft_wrap=False)
+        for line in table_blocks(table, console.width):
+            console.print(Text(line, style="" if line.startswith(" ") else "bold"), soft_wrap=True)
+    else:
+        console.print(_rich_metric_table(table, layout))
+    console.print(Text(table_note(table)), soft_wrap=False)
+    if layout == COMPACT:
+        left_out = (f"Intervals{' and seed spreads' if _seeds(table) else ''} left out to fit {console.width} "
+                    f"columns{'; the full table:' if full_table is not None else '.'}")
+        if full_table is not None and len(f"{left_out} {full_table}") <= console.width:
+            console.print(Text(f"{left_out} {full_table}"), soft_wrap=True)
+        else:
+            console.print(Text(left_out), soft_wrap=False)
+            if full_table is not None:   # a path on a line of its own, never broken
+                console.print(Text(str(full_table)), soft_wrap=True)
+    return layout
+
+
+def metric_table_layout(table: MetricTable, width: int, console: Console | None = None) -> str:
+    """The widest layout of `print_metric_table` whose table is at most `width` columns wide."""
+    console = out if console is None else console
+    options = console.options.update_width(_MEASURE_WIDTH)
+    for layout in (FULL, COMPACT):
+        if console.measure(_rich_metric_table(table, layout), options=options).maximum <= width:
+            return layout
+    return BLOCKS
+
+
+def _seeds(table: MetricTable) -> bool:
+    return any(c.n_seeds > 1 for r in table.rows for c in r.cells)
+
+
+def _rich_metric_table(table: MetricTable, layout: str) -> Table:
+    """The full (two spaces between columns) or compact (one space; two after the labels) rich table."""
+    full = layout == FULL
+    n_labels = len(table.label_columns)
+    rt = Table(title=escape(table.title), box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False,
+               padding=(0, 1 if full else 0, 0, 0))
+    for c in table.label_columns:
+        rt.add_column(escape(c), justify="left", no_wrap=True, overflow="fold")
+    for c in table.value_columns:
+        rt.add_column(escape(c), justify="right", no_wrap=True, overflow="fold")
+    for row in display_rows(table, intervals=full):
+        labels = row[:n_labels]
+        if not full:
+            labels[-1] += " "
+        rt.add_row(*[escape(v) for v in labels + row[n_labels:]])
+    return rt
 
 
 def _fmt(v: Any) -> str:

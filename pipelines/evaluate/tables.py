@@ -184,9 +184,12 @@ def _best(table: Table) -> list[set[int]]:
     return best
 
 
-def cell_text(e: Estimate, decimals: int) -> str:
-    """'98.7 [98.5, 98.9]', with '±0.2' after the value when several seeds were run."""
+def cell_text(e: Estimate, decimals: int, intervals: bool = True) -> str:
+    """'98.7 [98.5, 98.9]', with '±0.2' after the value when several seeds were run; '98.7' alone with
+    `intervals=False` (the compact form a narrow terminal gets: no interval, no seed spread)."""
     text = _fmt(e.mean, decimals)
+    if not intervals:
+        return text
     if e.n_seeds > 1 and not math.isnan(e.seed_std):
         text += f" ±{e.seed_std:.{decimals}f}"
     if not math.isnan(e.lo):
@@ -194,9 +197,10 @@ def cell_text(e: Estimate, decimals: int) -> str:
     return text
 
 
-def display_rows(table: Table) -> list[list[str]]:
-    """Rows of label cells then value cells as text (what the CLI prints and Markdown shows)."""
-    return [list(r.labels) + [cell_text(c, table.decimals) for c in r.cells] for r in table.rows]
+def display_rows(table: Table, intervals: bool = True) -> list[list[str]]:
+    """Rows of label cells then value cells as text (what the CLI prints and Markdown shows); values alone,
+    without intervals and seed spread, with `intervals=False`."""
+    return [list(r.labels) + [cell_text(c, table.decimals, intervals) for c in r.cells] for r in table.rows]
 
 
 def table_note(table: Table) -> str:
@@ -221,6 +225,29 @@ def table_note(table: Table) -> str:
     parts.append(f"values in {'percent' if table.unit == '%' else table.unit}; "
                  f"{'higher' if table.higher_is_better else 'lower'} is better")
     return "; ".join(parts) + "."
+
+
+def table_blocks(table: Table, width: int) -> list[str]:
+    """The table as text blocks, one per row, for a terminal narrower than the table: the row's labels on one
+    line ('a / b' for several label columns, named once on a first line), then its 'NC 98.7 [98.5, 98.9]'
+    items, indented by 2 and wrapped to `width` between items (an item is never split; one wider than the
+    width stands alone on its line). Labels are never shortened.
+
+    Returns the lines, without newlines.
+    """
+    gap, indent = "  ", "  "
+    lines = [" / ".join(table.label_columns) + ":"] if len(table.label_columns) > 1 else []
+    for r, text in zip(table.rows, display_rows(table)):
+        lines.append(" / ".join(r.labels))
+        line = ""
+        for c, v in zip(table.value_columns, text[len(r.labels):]):
+            item = f"{c} {v}"
+            if line and len(indent + line + gap + item) > width:
+                lines.append(indent + line)
+                line = ""
+            line = f"{line}{gap}{item}" if line else item
+        lines.append(indent + line)
+    return lines
 
 
 def table_csv(table: Table) -> str:
