@@ -4,8 +4,9 @@ For every scene the split's filter selects (NAVSIM's windowing, `pipelines.scene
 what NAVSIM's `Scene.get_future_trajectory(num_poses)` and `Scene.get_history_trajectory()` return
 (navsim-data.md section 3; NAVSIM `navsim/common/dataclasses.py`, main @ v2.2): the logged global
 rear-axle poses of the frames after (and up to) the current frame, expressed in the current frame with
-`pipelines.core.geometry.global_to_local`. The work is vectorised per log: all windows of a log are
-gathered as one (W, n + 1, 3) array of global poses and transformed at once.
+`pipelines.core.geometry.absolute_to_relative_se2` (NAVSIM's float operations, so the table holds NAVSIM's
+numbers to the bit). The work is vectorised per log: all windows of a log are gathered as one (W, n, 3)
+array of global poses and transformed at once (one (n, 3) block per window, as upstream converts it).
 
 Logs are independent tasks (`pipelines.core.executors.run_tasks`). A bad log (truncated pickle, malformed
 frame) or a bad scene (NaN poses) stops the run with an error naming it, or, with `skip_bad`, is recorded
@@ -32,7 +33,7 @@ import numpy as np
 from pipelines.core.errors import CddriveError, ConfigError, EmptySelectionError, InvalidTrajectoryError
 from pipelines.core.executors import ExecutorConfig, run_tasks
 from pipelines.core.failures import FAILURES_NAME, Failure, write_failures
-from pipelines.core.geometry import global_to_local
+from pipelines.core.geometry import absolute_to_relative_se2
 from pipelines.core.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from pipelines.core.progress import NullProgress, Progress
 from pipelines.scenes.filters import SceneFilter, Split, limit_scenes, scene_windows
@@ -96,7 +97,7 @@ def window_trajectories(ego_pose: np.ndarray, current: np.ndarray, num_history: 
             current + num_poses < F.
         num_history: H, history poses including the current one.
         num_poses: n, future poses (the current pose is not included).
-    Returns:
+    Returns (each window's rows bit for bit what NAVSIM's Scene methods return for it):
         future: (W, n, 3) local poses at 1..n frames after the current one (NAVSIM get_future_trajectory).
         history: (W, H, 3) local poses of the H frames up to the current one; the last is (0, 0, 0)
             (NAVSIM get_history_trajectory).
@@ -106,8 +107,8 @@ def window_trajectories(ego_pose: np.ndarray, current: np.ndarray, num_history: 
     origin = ego_pose[current]                                        # (W, 3)
     fut_idx = current[:, None] + np.arange(1, num_poses + 1)          # (W, n)
     hist_idx = current[:, None] + np.arange(1 - num_history, 1)       # (W, H)
-    future = global_to_local(ego_pose[fut_idx], origin)               # (W, n, 3)
-    history = global_to_local(ego_pose[hist_idx], origin)             # (W, H, 3)
+    future = absolute_to_relative_se2(ego_pose[fut_idx], origin)      # (W, n, 3)
+    history = absolute_to_relative_se2(ego_pose[hist_idx], origin)    # (W, H, 3)
     return future, history
 
 

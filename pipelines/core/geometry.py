@@ -3,8 +3,18 @@
 Conventions (NAVSIM's): metres and radians; a pose is (x, y, heading); heading is wrapped to
 (-pi, pi]; the local frame has its origin at the ego rear axle, x forward and y left.
 
-Reproduces NAVSIM's `convert_absolute_to_relative_se2_array` / nuPlan's
-`absolute_to_relative_poses` and `relative_to_absolute_poses` (restated, not copied).
+`global_to_local` / `local_to_global` are nuPlan's `absolute_to_relative_poses` and
+`relative_to_absolute_poses` (restated, not copied), to rounding. Where NAVSIM's numbers must be matched to
+the bit (the expert trajectory, the ego heading) two functions repeat upstream's floating-point operations
+in upstream's order, vectorised:
+
+- `yaw_from_quaternion`: pyquaternion 0.9.9 `Quaternion(*q).yaw_pitch_roll[0]`, NAVSIM's ego heading;
+- `absolute_to_relative_se2`: NAVSIM's `convert_absolute_to_relative_se2_array`
+  (navsim/planning/simulation/planner/pdm_planner/utils/pdm_geometry_utils.py, main @ 0a380a9), used by
+  `Scene.get_future_trajectory` / `get_history_trajectory`.
+
+Both reach the same BLAS and libm routines upstream reaches through numpy (a dot product, a 2x2 matrix
+product, `pow`), so they agree with upstream run on the same machine and numpy, not just on this one.
 """
 from __future__ import annotations
 
@@ -60,6 +70,35 @@ def global_to_local(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return np.stack([x, y, h], axis=-1)
 
 
+def absolute_to_relative_se2(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Express global poses in the frame of `origin`, bit for bit as NAVSIM's
+    `convert_absolute_to_relative_se2_array` (the expert trajectory of `Scene.get_future_trajectory`).
+
+    The same float64 operations as upstream, in its order, one origin per leading index:
+    1. d = poses - origin (x, y and heading);
+    2. theta = -heading0, R = [[cos theta, -sin theta], [sin theta, cos theta]], and (dx, dy) @ R.T as a
+       numpy matrix product of the (n, 2) block with the transposed (2, 2) view (BLAS, which may fuse the
+       multiply-add: `c dx + s dy` written out differs in the last bit), one product per leading index;
+    3. heading = arctan2(sin d_h, cos d_h) (NAVSIM's `normalize_angle`, [-pi, pi], not `wrap_angle`).
+    The result equals `global_to_local` to about 1e-9 m (UTM coordinates), not to the bit.
+
+    Args:
+        poses: (..., n, 3) global (x, y, heading).
+        origin: (..., 3) global pose of the local frame (broadcast against poses' leading dims).
+    Returns:
+        (..., n, 3) local (x, y, heading), heading in [-pi, pi].
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    theta = -origin[..., 2]                                                   # (...)
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)   # (..., 2, 2) C order
+    rel = np.ascontiguousarray(poses - origin[..., None, :])                 # (..., n, 3), rows of 3 as upstream
+    xy = rel[..., :2] @ np.swapaxes(rot, -1, -2)                              # (..., n, 2): (n, 2) @ R.T each
+    heading = np.arctan2(np.sin(rel[..., 2]), np.cos(rel[..., 2]))           # (..., n)
+    return np.concatenate([xy, heading[..., None]], axis=-1)
+
+
 def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Map local poses in the frame of `origin` to the global frame (inverse of `global_to_local`).
 
@@ -78,20 +117,40 @@ def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return np.stack([x, y, h], axis=-1)
 
 
-def yaw_from_quaternion(q_wxyz: np.ndarray) -> np.ndarray:
-    """Yaw of (w, x, y, z) quaternions, as pyquaternion's `yaw_pitch_roll[0]` gives it.
+#: pyquaternion's `is_unit` tolerance: a quaternion with |1 - |q|^2| below it is not normalised.
+PYQUATERNION_UNIT_TOLERANCE = 1e-14
 
-    The quaternion is normalised first, as pyquaternion does.
+
+def yaw_from_quaternion(q_wxyz: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions, bit for bit as pyquaternion's `Quaternion(*q).yaw_pitch_roll[0]`.
+
+    That is NAVSIM's ego heading (`Scene._build_ego_status`). The steps, each the same float64 operation as
+    pyquaternion 0.9.9's:
+    1. s = |q|^2 as `np.dot(q, q)` (BLAS ddot; here through matmul's vector-vector case, the same call);
+    2. only if not |1 - s| < 1e-14 (`is_unit`) and sqrt(s) > 0: q = q / sqrt(s) (`_normalise`); a zero or
+       NaN quaternion is left as it is (a zero one has yaw 0);
+    3. yaw = arctan2(2 (w z - x y), 1 - 2 (y^2 + z^2)), the squares as libm `pow(v, 2)` (what numpy's
+       scalar `**` calls; it differs from v * v in the last bit for about 1 value in 1000).
+
+    Note pyquaternion's `- x y` (the textbook z-y-x yaw has `+ x y`): with pitch and roll not zero the two
+    differ by about 2 x y rad; NAVSIM's is this one.
 
     Args:
-        q_wxyz: (..., 4) quaternions in w, x, y, z order.
+        q_wxyz: (..., 4) quaternions in w, x, y, z order (any float dtype; computed in float64).
     Returns:
-        (...) yaw in radians, (-pi, pi].
+        (...) yaw in radians, [-pi, pi].
     """
-    q = np.asarray(q_wxyz, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    q = np.array(q_wxyz, dtype=np.float64).reshape(-1, 4)                    # (N, 4), a C-contiguous copy
+    lead = np.shape(q_wxyz)[:-1]
+    sum_sq = (q[:, None, :] @ q[:, :, None])[:, 0, 0]                        # (N,) BLAS ddot of each row
+    with np.errstate(invalid="ignore"):
+        norm = np.sqrt(sum_sq)
+        rescale = ~(np.abs(1.0 - sum_sq) < PYQUATERNION_UNIT_TOLERANCE) & (norm > 0)
+    q = np.where(rescale[:, None], q / np.where(rescale, norm, 1.0)[:, None], q)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    num = 2.0 * (w * z - x * y)
+    den = 1.0 - 2.0 * (np.float_power(y, 2.0) + np.float_power(z, 2.0))     # float_power: libm pow, no v*v path
+    return np.arctan2(num, den).reshape(lead)
 
 
 def quaternion_from_yaw(yaw: np.ndarray | float) -> np.ndarray:

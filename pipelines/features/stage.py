@@ -187,6 +187,8 @@ def _scene_row(window, nmap, task: _LogTask, targets: np.ndarray | None, codec: 
             imgs.append(_load_image(root / cam.data_path))
         camera = b.stitch_cameras(*imgs)
     future = window.future_trajectory(needed)  # (needed, 3)
+    # the target is NAVSIM's get_future_trajectory(num_poses): converted as an (num_poses, 3) block of its own
+    trajectory = future if needed == cfg.num_poses else window.future_trajectory(cfg.num_poses)
     geometry = b.map_geometry(nmap, frame.ego_pose, cfg)
     base = b.map_classes(geometry, cfg)
     bev = b.bev_semantic_map(base, b.boxes_by_label(frame.annotations), np.zeros(3), cfg)
@@ -204,7 +206,7 @@ def _scene_row(window, nmap, task: _LogTask, targets: np.ndarray | None, codec: 
     else:
         camera_cell = None if camera is None else codec.encode(camera)
     return {"token": window.token, "log_name": window.log.name, "status": b.status_vector(frame),
-            "trajectory": future[:cfg.num_poses].ravel(), "lidar": codec.encode(lidar), "bev": codec.encode(bev),
+            "trajectory": trajectory.ravel(), "lidar": codec.encode(lidar), "bev": codec.encode(bev),
             "future_bev": codec.encode(future_bev), "future_anchor": anchor, "agent_states": states.ravel(),
             "agent_valid": valid, "pdm": codec.encode(pdm), "pdm_valid": pdm_valid, "camera": camera_cell}
 

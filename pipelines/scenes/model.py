@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pipelines.core.geometry import global_to_local, yaw_from_quaternion
+from pipelines.core.geometry import absolute_to_relative_se2, yaw_from_quaternion
 
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 MAP_LOCATIONS = ("us-nv-las-vegas-strip", "us-ma-boston", "us-pa-pittsburgh-hazelwood", "sg-one-north")
@@ -122,7 +122,8 @@ class Frame:
 class Log:
     """A whole log file: its frames in time order, plus struct-of-arrays ego views.
 
-    Properties (F = number of frames): timestamps_us (F,) int64; ego_pose (F, 3) global (x, y, yaw);
+    Properties (F = number of frames): timestamps_us (F,) int64; ego_pose (F, 3) global (x, y, yaw), the
+    yaw bit for bit NAVSIM's (pyquaternion's `yaw_pitch_roll[0]`, see `yaw_from_quaternion`);
     ego_velocity (F, 2) and ego_acceleration (F, 2) in each frame's own ego frame; driving_command
     (F, 4) int64; tokens (F,) str.
     """
@@ -215,7 +216,10 @@ class SceneWindow:
     def future_trajectory(self, num_poses: int | None = None) -> np.ndarray:
         """NAVSIM's `Scene.get_future_trajectory`: (n, 3) future rear-axle poses in the current frame.
 
-        Poses at t = 0.5, 1.0, ..., n * 0.5 s; the origin is not included.
+        Poses at t = 0.5, 1.0, ..., n * 0.5 s; the origin is not included. Bit for bit NAVSIM's: headings
+        as pyquaternion gives them (`Log.ego_pose`), frames `current + 1 ... current + n` converted by
+        `absolute_to_relative_se2` as one (n, 3) block, as upstream does. Ask for the n you need: BLAS may
+        block a longer product differently, so the first 8 of 10 poses are not promised the bits of 8.
         """
         n = self.num_future_frames if num_poses is None else num_poses
         if n > self.num_future_frames:
@@ -224,10 +228,11 @@ class SceneWindow:
                               expected=f"at most num_future_frames = {self.num_future_frames}")
         c = self.current_index
         poses = self.log.ego_pose[c:c + n + 1]
-        return global_to_local(poses[1:], poses[0])
+        return absolute_to_relative_se2(poses[1:], poses[0])
 
     def history_trajectory(self) -> np.ndarray:
-        """NAVSIM's `Scene.get_history_trajectory`: (H, 3) history poses in the current frame (last = 0)."""
+        """NAVSIM's `Scene.get_history_trajectory`, bit for bit: (H, 3) history poses in the current frame
+        (last = 0)."""
         c = self.current_index
         poses = self.log.ego_pose[self.start:c + 1]
-        return global_to_local(poses, poses[-1])
+        return absolute_to_relative_se2(poses, poses[-1])

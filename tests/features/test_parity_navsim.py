@@ -74,7 +74,7 @@ def _compare(store_dir, data_root, split, maps_root, cameras, vocab):
                 assert torch.equal(inputs.status[0], feats["status_feature"]), token
                 if cameras:
                     assert torch.equal(inputs.camera[0], feats["camera_feature"]), token
-            np.testing.assert_allclose(ds[where[token]].trajectory, targets["trajectory"].numpy(), rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(ds[where[token]].trajectory, targets["trajectory"].numpy(), err_msg=token)
             assert torch.equal(batch.targets.agent_states[0], targets["agent_states"]), token
             assert torch.equal(batch.targets.agent_valid[0], targets["agent_labels"]), token
             ours = batch.targets.bev_semantic[0]

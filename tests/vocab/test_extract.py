@@ -76,14 +76,15 @@ def test_fixture_matches_upstream_scene_loader(fixture_root, tmp_path):
 @settings(max_examples=20, deadline=None)
 @given(n_frames=st.integers(14, 40), seed=st.integers(0, 10_000), n=st.integers(1, 10), h=st.integers(1, 4))
 def test_vectorised_equals_per_scene_navsim(n_frames, seed, n, h):
-    """Batch result == stack of SceneWindow.future_trajectory / history_trajectory per scene."""
+    """Batch result == stack of SceneWindow.future_trajectory / history_trajectory per scene, to the bit (both
+    are NAVSIM's numbers: one (n, 3) block converted per scene)."""
     log = Log("l", tuple(make_frames("l", n_frames, seed)))
     sf = SceneFilter(num_history_frames=h, num_future_frames=10, frame_interval=1)
     table, failures = extract_log(log, sf, n)
     windows = [SceneWindow(log, s, h, 10) for s in range(0, n_frames - (h + 10) + 1)]
     assert not failures and table.tokens.tolist() == [w.token for w in windows]
-    assert np.allclose(table.future, np.stack([w.future_trajectory(n) for w in windows]), atol=1e-9)
-    assert np.allclose(table.history, np.stack([w.history_trajectory() for w in windows]), atol=1e-9)
+    assert np.array_equal(table.future, np.stack([w.future_trajectory(n) for w in windows]))
+    assert np.array_equal(table.history, np.stack([w.history_trajectory() for w in windows]))
     assert np.allclose(table.velocity, log.ego_velocity[[w.current_index for w in windows]])
 
 
