@@ -1,5 +1,5 @@
 # NAVSIM agent config for cddrive's planner (copy to navsim/planning/script/config/common/agent/cddrive_agent.yaml):
-#   python navsim/planning/script/run_pdm_score.py train_test_split=navtest agent=cddrive_agent \
+#   python navsim/planning/script/run_pdm_score_one_stage.py train_test_split=navtest agent=cddrive_agent \
 #       agent.checkpoint_path=/path/to/last.pt experiment_name=cddrive
 # cddrive must be importable in NAVSIM's environment (pip install -e <cddrive checkout>).
 _target_: pipelines.evaluate.navsim_agent.CdDriveAgent
