@@ -47,6 +47,10 @@ class PlannerConfig:
         refiner_status_key: the refiner's ego cross-attention reads the ego-status token (Linear(8 -> D) of the
             status, the perception's) beside the ego query: the status predicts the residual to the nearest
             anchor linearly (benchmarks/refiner_probe.py), which a TransFuser ego query carries only in part.
+        refiner_ffn_residual: a residual connection around each decoder layer's FFN (norm3(f + FFN(f))).
+            DiffusionDrive's layer (and the paper preset) has none (norm3(FFN(f))); with it the refiner learns a
+            status-determined residual in fewer steps (benchmarks/refiner_learnability.py), which the CPU
+            recipe needs.
         bev_semantic_stride: decode the BEV maps at 1/stride of the target resolution and compare them with
             the target pixels at the centres of stride x stride blocks (1 = full 128 x 256; CPU presets use 4).
     HATNA [paper]: hatna on/off, kernel size 5, sigma (not in the paper: 1.0), alpha 1, eps 1e-6, gain.
@@ -111,6 +115,7 @@ class PlannerConfig:
     anchor_embedding: bool = True
     anchor_pose_encoding: bool = False
     refiner_status_key: bool = False
+    refiner_ffn_residual: bool = False
     refiner_dropout: float = 0.1
     # ---- HATNA
     hatna: bool = True

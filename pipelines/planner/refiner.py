@@ -5,7 +5,7 @@ conditioned on the dense BEV map, the agent queries, the ego query and the times
   1. BEV cross-attention by sampling: the (value-projected) dense BEV is sampled bilinearly at the query's n
      reference points; weights = softmax over the points of Linear(query) (zero-initialised); residual.
   2. cross-attention to the agent queries + residual, LayerNorm; 3. to the ego query + residual, LayerNorm.
-  4. FFN then LayerNorm; 5. time modulation f * (1 + scale) + shift from the time embedding.
+  4. FFN then LayerNorm (no residual, as DiffusionDrive; `refiner_ffn_residual` adds one); 5. time modulation f * (1 + scale) + shift from the time embedding.
   6. heads: position refinement (n, 2) and heading pi * tanh (an own MLP head, paper eq. heading).
 Anchor refinement (paper eq. refine): stage 1 outputs p_hat = p_anchor + delta; stage s > 1 refines the
 previous stage's output (detached), which also becomes its reference points (D5). Every stage gets the same
@@ -83,6 +83,7 @@ class RefinerLayer(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.n = cfg.num_poses
+        self.ffn_residual = cfg.refiner_ffn_residual
         self.bev = BEVSampling(d, cfg.num_poses, cfg.refiner_dropout)
         self.agent_attn = nn.MultiheadAttention(d, cfg.n_heads, batch_first=True)
         self.ego_attn = nn.MultiheadAttention(d, cfg.n_heads, batch_first=True)
@@ -101,7 +102,7 @@ class RefinerLayer(nn.Module):
         f = self.bev(q, points, value, half_extent_m)
         f = self.norm1(f + self.drop1(self.agent_attn(f, agent_q, agent_q, need_weights=False)[0]))
         f = self.norm2(f + self.drop2(self.ego_attn(f, ego_q, ego_q, need_weights=False)[0]))
-        f = self.norm3(self.ffn(f))
+        f = self.norm3(f + self.ffn(f) if self.ffn_residual else self.ffn(f))
         scale, shift = self.modulation(temb).chunk(2, dim=-1)
         f = f * (1 + scale) + shift
         b, k, _ = f.shape

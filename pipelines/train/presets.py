@@ -55,7 +55,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "model": {
             **CPU_PERCEPTION, "use_camera": True, "wm_ffn": 128, "score_hidden": 64, "scorer_train_vocab": 16,
             "scorer_train_refined": 16, "train_anchors": 32, "refiner_dropout": 0.0, "wm_dropout": 0.0,
-            "anchor_pose_encoding": True, "refiner_status_key": True,
+            "anchor_pose_encoding": True, "refiner_status_key": True, "refiner_ffn_residual": True,
         },
     },
     "ego-status-mlp": {

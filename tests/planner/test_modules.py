@@ -90,6 +90,27 @@ def test_regression_refiner_is_one_deterministic_pass():
     torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("residual", [False, True])
+def test_refiner_ffn_residual(residual):
+    """With the FFN's output layer zeroed, norm3(FFN(f)) = LayerNorm(0) is the same for every query (a layer
+    without the residual forgets its input), while norm3(f + FFN(f)) = LayerNorm(f) keeps it."""
+    from pipelines.planner.refiner import RefinerLayer
+    torch.manual_seed(0)
+    cfg = tiny(refiner_ffn_residual=residual)
+    layer = RefinerLayer(cfg).eval()
+    torch.nn.init.zeros_(layer.ffn[-1].weight)
+    torch.nn.init.zeros_(layer.ffn[-1].bias)
+    d, n = cfg.d_model, cfg.num_poses
+    q = torch.randn(1, 3, d)
+    points = torch.randn(1, 3, n, 2)
+    value = torch.randn(1, d, 8, 8)
+    with torch.no_grad():
+        dxy, _ = layer(q, points, value, torch.randn(1, 2, d), torch.randn(1, 1, d), torch.zeros(1, 1, d), 32.0)
+    same = torch.allclose(dxy[0, 0], dxy[0, 1]) and torch.allclose(dxy[0, 0], dxy[0, 2])
+    assert dxy.shape == (1, 3, n, 2)
+    assert same != residual
+
+
 def test_ego_status_mlp_reorders_navsim_inputs():
     cfg = tiny(kind="ego_status_mlp", mlp_hidden=16)
     m = EgoStatusMLP(cfg)
