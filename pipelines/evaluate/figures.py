@@ -11,6 +11,9 @@
   without HATNA, with the kink measure of each set (`kinks`: the largest turning angle between consecutive
   segments of a trajectory, origin included).
 - `subscore_bars`: the paper's columns of several agents side by side, with their bootstrap intervals.
+- `refinement_panel`: how far the refiner moves its anchors: a histogram (log metres) of every refined
+  candidate's displacement from its anchor, per run, with `refinement_stats` (quantiles, and how much an
+  anchor's offset varies across scenes: a refiner that ignores the scene moves each anchor the same way).
 Inputs come from `cddrive eval` outputs (`candidates.parquet`, `scores.csv`) and the metric cache.
 """
 from __future__ import annotations
@@ -334,11 +337,67 @@ def subscore_bars(rows: Sequence[tuple[str, SceneScores]], config: BootstrapConf
     return fig
 
 
+def refined_offsets(candidates: dict[str, CandidateSet]) -> list[tuple[int, np.ndarray]]:
+    """(anchor, offset (n, 2)) of every refined candidate whose vocabulary entry is in the same set (a unified
+    set holds both): offset = refined xy - anchor xy. Raises DataFormatError when a scene has refined
+    candidates but no vocabulary entries, or when no refined candidate has its anchor beside it."""
+    out = []
+    for cs in candidates.values():
+        is_v, is_r = cs.source == SOURCE_VOCAB, cs.source == SOURCE_REFINED
+        if is_r.any() and not is_v.any():
+            raise DataFormatError(f"scene {cs.token} has refined candidates but no vocabulary entries",
+                                  expected="a unified candidate set (vocab + refined)",
+                                  fix="evaluate with --candidate-set unified")
+        vocab = {int(a): cs.poses[i, :, :2] for i, a in zip(np.flatnonzero(is_v), cs.anchor[is_v])}
+        out += [(int(cs.anchor[i]), cs.poses[i, :, :2] - vocab[int(cs.anchor[i])])
+                for i in np.flatnonzero(is_r) if int(cs.anchor[i]) in vocab]
+    if not out:
+        raise DataFormatError("no refined candidate with its anchor in these candidates",
+                              expected="candidates.parquet of a unified set", fix="evaluate with --candidate-set unified")
+    return out
+
+
+def refinement_stats(candidates: dict[str, CandidateSet]) -> dict[str, float | int]:
+    """How far the refiner moves its anchors. A refined candidate's displacement is the mean over its n poses
+    of |offset| (`refined_offsets`). Returns the counts, the mean / median / 10th / 90th percentile
+    displacement (m) and `offset_scene_std_m`: per anchor, the standard deviation over scenes of its (n, 2)
+    offset, averaged over poses, coordinates and anchors (0 when every anchor moves the same way in every
+    scene, i.e. the refiner ignores the scene)."""
+    offsets = refined_offsets(candidates)
+    d = np.asarray([np.linalg.norm(o, axis=-1).mean() for _, o in offsets])
+    by_anchor: dict[int, list[np.ndarray]] = {}
+    for a, o in offsets:
+        by_anchor.setdefault(a, []).append(o)
+    spread = [np.stack(v).std(axis=0).mean() for v in by_anchor.values() if len(v) > 1]
+    return {"refined_candidates": int(d.size), "scenes": len(candidates), "mean_m": float(d.mean()),
+            "median_m": float(np.median(d)), "p10_m": float(np.percentile(d, 10)), "p90_m": float(np.percentile(d, 90)),
+            "offset_scene_std_m": float(np.mean(spread)) if spread else None}
+
+
+def refinement_panel(runs: Sequence[tuple[str, dict[str, CandidateSet]]]):
+    """Histogram (log-spaced bins, 1 mm .. 30 m) of the refined-to-anchor displacement of every run."""
+    fig = figure(900, 420)
+    ax = fig.add_subplot(1, 1, 1)
+    bins = np.logspace(-3, np.log10(30.0), 61)
+    for label, cands in runs:
+        d = np.asarray([np.linalg.norm(o, axis=-1).mean() for _, o in refined_offsets(cands)])
+        st = refinement_stats(cands)
+        ax.hist(np.clip(d, bins[0], bins[-1]), bins=bins, histtype="step", linewidth=1.6,
+                label=f"{label}: median {st['median_m']:.3g} m, across-scene offset std {st['offset_scene_std_m'] or 0:.3g} m")
+    ax.set_xscale("log")
+    ax.set_xlabel("refined candidate to its anchor: mean displacement over the poses (m)")
+    ax.set_ylabel("refined candidates")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(True, color="0.92")
+    fig.tight_layout()
+    return fig
+
+
 # --------------------------------------------------------------------------------------------------
 # `cddrive plot`
 # --------------------------------------------------------------------------------------------------
 
-PANELS = ("bev", "bars", "overcorrection", "hatna")
+PANELS = ("bev", "bars", "overcorrection", "hatna", "refinement")
 
 
 @dataclass(frozen=True)
@@ -385,6 +444,7 @@ def plot_runs(eval_dirs: Sequence[str | Path], out_dir: str | Path, config: Plot
     """Draw the chosen panels of one or more `cddrive eval` outputs into out_dir; returns the PNG paths."""
     from pipelines.core.errors import ConfigError
     from pipelines.core.manifest import read_manifest
+    from pipelines.core.atomic import write_json_atomic
     from pipelines.core.plotting import save_figure
     from pipelines.pdm.store import MetricCacheStore
 
@@ -431,6 +491,12 @@ def plot_runs(eval_dirs: Sequence[str | Path], out_dir: str | Path, config: Plot
         picks = kinkiest_scenes(with_h, without, config.panel_scenes)
         ctxs = {t: store.load(t) for t in picks}
         written.append(save_figure(hatna_panel(picks, with_h, without, ctxs), out_dir / "hatna.png"))
+    if "refinement" in config.panels:
+        runs = [(label, read_candidates(d, [str(t) for t in np.asarray(sc.tokens)[np.asarray(sc.valid)]]))
+                for d, label, sc in zip(dirs, labels, scores)]
+        stats = {label: refinement_stats(c) for label, c in runs}
+        written.append(save_figure(refinement_panel(runs), out_dir / "refinement.png"))
+        written.append(write_json_atomic(out_dir / "refinement.json", stats))
     return written
 
 

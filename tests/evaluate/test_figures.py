@@ -10,8 +10,9 @@ from eval_doubles import SERIAL, DoublePlanner, features_for, straight_vocabular
 from pipelines.core.errors import ConfigError
 from pipelines.evaluate.agents import ConstantVelocityAgent, PlannerAgent
 from pipelines.evaluate.bootstrap import BootstrapConfig
+from pipelines.core.errors import DataFormatError
 from pipelines.evaluate.figures import (CandidateSet, PlotConfig, kinks, overcorrection_cases, overcorrection_panel,
-                                        plot_runs, select_tokens)
+                                        plot_runs, refinement_stats, select_tokens)
 from pipelines.evaluate.loop import EvalConfig, run_eval
 from pipelines.evaluate.results import read_scores_csv
 from pipelines.pdm.store import MetricCacheStore
@@ -103,3 +104,40 @@ def test_select_tokens(runs):
         select_tokens(s, "nope")
     with pytest.raises(ConfigError, match="unknown panel"):
         PlotConfig(panels=("pie",))
+
+
+def _unified(token: str, dx: float) -> CandidateSet:
+    """Two straight anchors (0: 1 m/pose along x, 1: along y) and anchor 0 refined by dx metres along x."""
+    t = np.arange(1, 9, dtype=np.float64)
+    a0 = np.stack([t, 0 * t, 0 * t], -1)
+    a1 = np.stack([0 * t, t, 0 * t], -1)
+    r0 = a0 + np.array([dx, 0.0, 0.0])
+    return CandidateSet(token, np.stack([a0, a1, r0]), np.array([SOURCE_VOCAB, SOURCE_VOCAB, SOURCE_REFINED]),
+                        np.array([0, 1, 0]), np.zeros(3), 0)
+
+
+def test_refinement_stats_hand_values():
+    st = refinement_stats({"a": _unified("a", 1.0), "b": _unified("b", 3.0)})
+    assert st["refined_candidates"] == 2 and st["scenes"] == 2
+    assert st["mean_m"] == pytest.approx(2.0) and st["median_m"] == pytest.approx(2.0)
+    # the x offset is 1 and 3 (std 1), the y offset 0 (std 0): mean over (n, 2) = 0.5
+    assert st["offset_scene_std_m"] == pytest.approx(0.5)
+    same = refinement_stats({"a": _unified("a", 2.0), "b": _unified("b", 2.0)})
+    assert same["offset_scene_std_m"] == pytest.approx(0.0)
+
+
+def test_refinement_stats_needs_the_anchors_beside_the_refined():
+    cs = _unified("a", 1.0)
+    only_refined = CandidateSet("a", cs.poses[2:], cs.source[2:], cs.anchor[2:], cs.score[2:], 0)
+    with pytest.raises(DataFormatError, match="unified"):
+        refinement_stats({"a": only_refined})
+
+
+def test_refinement_panel(runs, tmp_path):
+    _, smooth, kinky, _ = runs
+    paths = plot_runs([smooth, kinky], tmp_path, PlotConfig(tokens="worst:1", panels=("refinement",)),
+                      labels=["smooth", "kinky"])
+    assert {p.name for p in paths} == {"refinement.png", "refinement.json"}
+    import json
+    stats = json.loads((tmp_path / "refinement.json").read_text())
+    assert set(stats) == {"smooth", "kinky"} and stats["kinky"]["mean_m"] > stats["smooth"]["mean_m"]
