@@ -11,7 +11,9 @@
   split: NAVSIM's score, human filter applied in v2): the upper bound of selecting from this vocabulary.
   Privileged (the targets are computed from the future).
 - cddrive / transfuser / ego-status-mlp: a trained planner (`cddrive train`, `Planner.plan(PlannerInputs)`), with the
-  inference-time candidate-set variants of the ablations passed into the planner.
+  inference-time candidate-set variants of the ablations passed into the planner. One scene per forward and
+  the diffusion noise seeded by the scene's inputs (`pipelines.planner.planner.input_seeds`), so a scene's
+  plan is the same in any batch and the same as the NAVSIM adapter's, which plans one AgentInput at a time.
 
 An agent without candidates returns its one trajectory as a single candidate (PlanOutput's contract). The
 frame of every trajectory: the current ego rear axle, x forward, y left; metres, radians.
@@ -29,8 +31,8 @@ from pipelines.core.errors import ConfigError, DataFormatError, ManifestMismatch
 from pipelines.core.geometry import constant_velocity_poses, global_to_local
 from pipelines.features.batch import PlannerInputs
 from pipelines.pdm.context import ScoringContext, StateIndex
-from pipelines.planner.output import SOURCE_OTHER, SOURCE_VOCAB, PlanOutput
-from pipelines.planner.planner import scene_seeds
+from pipelines.planner.output import SOURCE_OTHER, SOURCE_VOCAB, PlanOutput, concat_outputs
+from pipelines.planner.planner import NOISE_SEED_SCHEME, input_seeds
 
 log = logging.getLogger(__name__)
 
@@ -69,18 +71,22 @@ class SceneBatch:
 
     def take(self, i: int) -> "SceneBatch":
         """Scene i alone (a batch of one)."""
-        inputs = None
-        if self.inputs is not None:
-            sl = slice(i, i + 1)
-            inputs = PlannerInputs(None if self.inputs.camera is None else self.inputs.camera[sl],
-                                   self.inputs.lidar[sl], self.inputs.status[sl])
+        inputs = None if self.inputs is None else input_row(self.inputs, i)
         return SceneBatch((self.tokens[i],), None if self.contexts is None else (self.contexts[i],), inputs)
+
+
+def input_row(inputs: PlannerInputs, i: int) -> PlannerInputs:
+    """Scene i's inputs (batch of one) in fresh contiguous tensors: a scene planned alone sees the same memory
+    layout whether it came from a batch of the feature store or from NAVSIM's AgentInput."""
+    row = lambda t: None if t is None else t[i:i + 1].clone(memory_format=torch.contiguous_format)  # noqa: E731
+    return PlannerInputs(row(inputs.camera), row(inputs.lidar), row(inputs.status))
 
 
 class Agent(Protocol):
     """name: label in tables and file names; kind: one of AGENT_NAMES; needs_features: reads the feature
     store; needs_cache: reads metric-cache contexts; privileged: uses information a test-time agent has not
-    (refused for leaderboard submissions, as NAVSIM refuses `requires_scene` agents)."""
+    (refused for leaderboard submissions, as NAVSIM refuses `requires_scene` agents). An agent may also have
+    `provenance` (a dict of how it plans), which eval records in its manifest."""
 
     name: str
     kind: str
@@ -264,6 +270,12 @@ class PlannerAgent:
     unified output: CdDrive's scorer attends across the candidates it scores, so a candidate's score depends
     on the set it is scored in.
 
+    Reproducible by default: the network runs on one scene per forward (`input_row`), and CdDrive's diffusion
+    noise is seeded by `input_seeds` of the scene's inputs, so a scene's plan is bit for bit the same in any
+    batch of `cddrive eval` and through the NAVSIM adapter (one AgentInput per call), on one machine with one
+    torch build. `batched_forward` runs each `plan` batch in one forward instead: faster, and the plan then
+    depends on the batch at float rounding (docs/cli.md gives the measured effect).
+
     Args:
         planner: the loaded planner.
         kind: one of PLANNER_AGENTS (must be the checkpoint's).
@@ -272,6 +284,7 @@ class PlannerAgent:
         candidate_set: unified | vocab | refined.
         num_candidates: plan with this many anchors (a seeded random subset of the vocabulary), None = all.
         subset_seed: seed of that subset.
+        batched_forward: one forward per batch instead of one per scene.
     """
 
     needs_features = True
@@ -280,7 +293,7 @@ class PlannerAgent:
 
     def __init__(self, planner: PlannerLike, kind: str = "cddrive", *, name: str | None = None,
                  device: str = "cpu", candidate_set: str = "unified", num_candidates: int | None = None,
-                 subset_seed: int = 0):
+                 subset_seed: int = 0, batched_forward: bool = False):
         if kind not in PLANNER_AGENTS:
             raise ConfigError(f"planner agent kind {kind!r}", expected=f"one of {PLANNER_AGENTS}")
         have = str(getattr(planner, "kind", ""))
@@ -296,6 +309,7 @@ class PlannerAgent:
                               fix=f"drop --candidate-set / --num-candidates for {kind}")
         self.planner, self.kind, self.device = planner, kind, device
         self.candidate_set, self.num_candidates, self.subset_seed = candidate_set, num_candidates, subset_seed
+        self.batched_forward = bool(batched_forward)
         subset = anchor_subset(int(getattr(planner, "num_anchors", 0)), num_candidates, subset_seed)
         self.anchors = None if subset is None else torch.as_tensor(subset, dtype=torch.int64)
         variant = "" if candidate_set == "unified" and num_candidates is None else \
@@ -306,16 +320,31 @@ class PlannerAgent:
     def uses_camera(self) -> bool:
         return bool(getattr(self.planner, "uses_camera", False))
 
+    @property
+    def provenance(self) -> dict[str, str | None]:
+        """How this agent plans, for the eval manifest: the noise-seed scheme (None: no diffusion noise) and
+        the forward ("per-scene" | "batched")."""
+        return {"noise_seed": NOISE_SEED_SCHEME if self.kind == "cddrive" else None,
+                "forward": "batched" if self.batched_forward else "per-scene"}
+
     def plan(self, batch: SceneBatch) -> PlanOutput:
         if batch.inputs is None:
             raise MissingDataError(f"agent {self.name} needs planner inputs (the feature store) for "
                                    f"{len(batch)} scene(s)", fix="pass --features DIR (`cddrive cache-features`)")
+        seeds = input_seeds(batch.inputs, self.uses_camera) if self.kind == "cddrive" else None
+        if self.batched_forward:
+            return self._forward(batch.inputs, seeds)
+        return concat_outputs([self._forward(input_row(batch.inputs, i), None if seeds is None else seeds[i:i + 1])
+                               for i in range(len(batch))])
+
+    def _forward(self, inputs: PlannerInputs, seeds: torch.Tensor | None) -> PlanOutput:
+        """One planner call on (B, ...) inputs with their (B,) seeds -> PlanOutput on the CPU."""
         with torch.no_grad():
             if self.kind in TRAJECTORY_PLANNERS:
-                out = self.planner.plan(batch.inputs.to(self.device))
-            else:  # the diffusion noise is seeded by the scene token: the same plan in any batch
-                out = self.planner.plan(batch.inputs.to(self.device), candidate_set=self.candidate_set,
-                                        anchors=self.anchors, seeds=scene_seeds(batch.tokens))
+                out = self.planner.plan(inputs.to(self.device))
+            else:
+                out = self.planner.plan(inputs.to(self.device), candidate_set=self.candidate_set,
+                                        anchors=self.anchors, seeds=seeds)
         return _to_cpu(out)
 
 

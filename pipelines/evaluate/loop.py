@@ -15,7 +15,8 @@ The run, in order:
    `candidate_scores.parquet` (with `score_candidates`: every candidate's real sub-scores, no EC),
    `ade.csv` (per scene: ADE of the selected trajectory and min-ADE of each candidate source to the logged
    future), `table.{csv,md,tex}` (the paper's layout with intervals), `failures.parquet`, `summary.json`,
-   `manifest.json`, and `submission.pkl` (NAVSIM's leaderboard pickle) when asked.
+   `manifest.json` (with a planner agent: its noise-seed scheme and whether it ran one scene or one batch
+   per forward), and `submission.pkl` (NAVSIM's leaderboard pickle) when asked.
 `plan_only` skips the metric cache and scoring (leaderboard splits have no ground truth): planner agents
 only, outputs the trajectories, candidates and the submission.
 """
@@ -357,7 +358,8 @@ def run_eval(split: Split, maps_root: str | Path | None, cache_dir: str | Path, 
     paths["summary"] = write_json_atomic(out_dir / SUMMARY, summary)
     paths["manifest"] = write_manifest(out_dir, STAGE, config,
                                        inputs={"split": split.name, "cache_dir": str(cache_dir), "agent": agent.name,
-                                               "agent_kind": agent.kind, **(inputs or {})},
+                                               "agent_kind": agent.kind, **dict(getattr(agent, "provenance", {})),
+                                               **(inputs or {})},
                                        dims={"benchmark": version},
                                        counts={"scenes": n_scenes, "planned": len(planned),
                                                "invalid": summary["n_invalid"], "failures": len(failures)})

@@ -9,7 +9,9 @@ main @ 0a380a9 and v1.1 alike; their AbstractAgent constructors differ and both 
 the 4 history frames (ego_velocity, ego_acceleration, driving_command in the current ego frame), the current
 frame's LiDAR and (for planners with an image branch) CAM_L0 / CAM_F0 / CAM_R0, turned into PlannerInputs by
 the feature store's builders (`pipelines.features.navsim_inputs`), so the planner sees the tensors
-`cddrive cache-features` stores.
+`cddrive cache-features` stores. It plans them through `PlannerAgent` as `cddrive eval` does (one scene per
+forward, the diffusion noise seeded by `input_seeds` of those tensors, not by a scene token, which NAVSIM
+does not hand an agent), so `requires_scene` stays False and its trajectories are `cddrive eval`'s.
 """
 from __future__ import annotations
 
@@ -91,7 +93,7 @@ class CdDriveAgent(AbstractAgent):
         if self._planner is None:
             self.initialize()
         inputs = planner_inputs_from_agent_input(agent_input, cameras=self._planner.uses_camera)
-        out = self._planner.plan(SceneBatch(("navsim",), None, inputs))
+        out = self._planner.plan(SceneBatch(("agent-input",), None, inputs))  # the token is only a label
         if abs(out.interval_s - sampling.interval_length) > 1e-9 or out.trajectory.shape[1] != sampling.num_poses:
             raise ManifestMismatchError(f"the planner plans {out.trajectory.shape[1]} poses every {out.interval_s} s",
                                         expected=f"NAVSIM's sampling: {sampling.num_poses} every "

@@ -235,7 +235,9 @@ class AgentSpec:
     agent: one of AGENT_NAMES (default: cddrive when a checkpoint is given); checkpoint: `cddrive train`'s
     last.pt (cddrive, ego-status-mlp); targets: `cddrive cache-metrics` output of the evaluated split
     (vocab-oracle, with the vocabulary); device: cpu | cuda | auto; candidate_set / num_candidates /
-    subset_seed: the planner's inference-time candidate-set variant; name: the row label.
+    subset_seed: the planner's inference-time candidate-set variant; name: the row label; batched_forward:
+    run the planner on a whole batch per forward (faster; the plan then depends on the batch at float
+    rounding) instead of one scene per forward, as NAVSIM's adapter does (the default).
     """
 
     agent: str | None = None
@@ -246,6 +248,7 @@ class AgentSpec:
     num_candidates: int | None = None
     subset_seed: int = 0
     name: str | None = None
+    batched_forward: bool = False
 
     @property
     def kind(self) -> str:
@@ -294,9 +297,13 @@ def build_agent(spec: AgentSpec, benchmark: str, *, vocabulary: np.ndarray | Non
         if spec.agent is None:  # --checkpoint alone: the checkpoint's own kind
             kind = str(getattr(planner, "kind", kind))
         return PlannerAgent(planner, kind, name=spec.name, device=device, candidate_set=spec.candidate_set,
-                            num_candidates=spec.num_candidates, subset_seed=spec.subset_seed)
+                            num_candidates=spec.num_candidates, subset_seed=spec.subset_seed,
+                            batched_forward=spec.batched_forward)
     if spec.checkpoint:
         raise ConfigError(f"agent {kind} takes no checkpoint", fix="drop --checkpoint, or use --agent cddrive")
+    if spec.batched_forward:
+        raise ConfigError(f"batched_forward for agent {kind}", expected="a planner checkpoint (cddrive, "
+                          f"{', '.join(TRAJECTORY_PLANNERS)})", fix="drop --batched-forward")
     if kind == "vocab-oracle":
         if vocabulary is None or not spec.targets:
             raise ConfigError("agent vocab-oracle needs --vocab and --targets",

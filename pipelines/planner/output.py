@@ -10,8 +10,11 @@ sub-scores. Poses in the current ego rear-axle frame (x forward, y left), metres
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
+
+from ..core.errors import DataFormatError
 
 #: candidate_source values
 SOURCE_VOCAB = 0
@@ -44,3 +47,30 @@ class PlanOutput:
     imitation: torch.Tensor | None
     score: torch.Tensor
     interval_s: float = 0.5
+
+
+def concat_outputs(outputs: Sequence[PlanOutput]) -> PlanOutput:
+    """The outputs of consecutive sub-batches (e.g. one scene each) as one batch, scenes in the order given.
+
+    Args:
+        outputs: PlanOutputs of B_1, B_2, ... scenes with one candidate layout (the same C, sources, anchors,
+            metric names and interval), on one device.
+    Returns:
+        PlanOutput of sum(B_i) scenes.
+    Raises:
+        DataFormatError: outputs of different candidate layouts.
+    """
+    if not outputs:
+        raise DataFormatError("no outputs to concatenate", expected="at least one PlanOutput")
+    first = outputs[0]
+    for o in outputs[1:]:
+        if (o.metric_names != first.metric_names or o.interval_s != first.interval_s
+                or not torch.equal(o.candidate_source, first.candidate_source)
+                or not torch.equal(o.candidate_anchor, first.candidate_anchor)
+                or (o.imitation is None) != (first.imitation is None)):
+            raise DataFormatError("plan outputs of different candidate layouts (sources, anchors, metric names, "
+                                  "interval or imitation)", expected="sub-batches planned with one configuration")
+    cat = lambda name: torch.cat([getattr(o, name) for o in outputs], dim=0)  # noqa: E731
+    return PlanOutput(cat("trajectory"), cat("selected"), cat("candidates"), first.candidate_source,
+                      first.candidate_anchor, cat("sub_scores"), first.metric_names,
+                      None if first.imitation is None else cat("imitation"), cat("score"), first.interval_s)

@@ -11,16 +11,21 @@ sub-scores), and so does TransFuser (its regressed trajectory).
 What eval checks before planning (from the checkpoint): `benchmark` (the targets' version the sim heads
 learned), `vocab_sha256` (the hash `cache-metrics` / `cache-features` record), `preset`, `kind`
 ("cddrive" | "ego-status-mlp" | "transfuser"), `uses_camera`, `num_anchors` (K).
+
+The diffusion noise of a scene is seeded by a digest of the planner inputs it is planned from
+(`input_seeds`), which `cddrive eval` (the feature store) and the NAVSIM adapter (NAVSIM's AgentInput) build
+bit for bit alike, so both draw the same noise without the scene token NAVSIM does not hand an agent.
 """
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
-from typing import Sequence
 
+import numpy as np
 import torch
 
 from ..core.config import layer_config
+from ..core.errors import DataFormatError
 from ..features.batch import PlannerInputs
 from .checkpoint import load_checkpoint
 from .config import PlannerConfig
@@ -44,10 +49,40 @@ def select(out: ModelOutput, cfg: PlannerConfig, decision: str | None = None) ->
                       out.imitation_logits.float().softmax(-1), score, cfg.interval_s)
 
 
-def scene_seeds(tokens: Sequence[str]) -> torch.Tensor:
-    """(B,) int64 noise seeds of scenes from their tokens (the first 7 bytes of sha256(token))."""
-    return torch.tensor([int.from_bytes(hashlib.sha256(t.encode()).digest()[:7], "big") for t in tokens],
-                        dtype=torch.int64)
+#: the scheme of `input_seeds`, recorded in eval manifests (a new scheme gets a new name)
+NOISE_SEED_SCHEME = "blake2b-63 of the planner inputs (status, lidar[, camera]), v1"
+
+
+def input_seeds(inputs: PlannerInputs, camera: bool) -> torch.Tensor:
+    """(B,) int64 noise seeds of scenes from exactly the planner inputs the network reads.
+
+    Seed of scene b: one `hashlib.blake2b(digest_size=8, person=b"cddrive-noise")` fed, in this order, for
+    status (8,), lidar (1, 256, 256) and, when `camera`, camera (3, 256, 1024): the name in ASCII, the row's
+    shape as little-endian int64, then its values as C-ordered little-endian float32 bytes; the 8-byte digest
+    read big-endian and shifted right by one bit (a 63-bit int, so it fits int64). Any bit of any input the
+    planner reads changes the seed; nothing else (token, batch, device, the other scenes) enters it.
+
+    Args:
+        inputs: B scenes' planner inputs (float32, any device).
+        camera: include the camera input (the planner reads it: `Planner.uses_camera`).
+    Raises:
+        DataFormatError: `camera` without a camera input.
+    """
+    if camera and inputs.camera is None:
+        raise DataFormatError("noise seeds of a camera planner from inputs without a camera",
+                              expected="PlannerInputs with camera (B, 3, 256, 1024)")
+    parts = [("status", inputs.status), ("lidar", inputs.lidar)] + ([("camera", inputs.camera)] if camera else [])
+    arrays = [(name.encode("ascii"), np.ascontiguousarray(t.detach().cpu().numpy(), dtype="<f4"))
+              for name, t in parts]
+    seeds = []
+    for b in range(inputs.batch_size):
+        h = hashlib.blake2b(digest_size=8, person=b"cddrive-noise")
+        for name, array in arrays:
+            h.update(name)
+            h.update(np.asarray(array.shape[1:], dtype="<i8").tobytes())
+            h.update(array[b].tobytes())
+        seeds.append(int.from_bytes(h.digest(), "big") >> 1)
+    return torch.tensor(seeds, dtype=torch.int64)
 
 
 class Planner:
@@ -106,23 +141,28 @@ class Planner:
     @torch.no_grad()
     def plan(self, inputs: PlannerInputs, candidate_set: str | None = None, decision: str | None = None,
              anchors: torch.Tensor | None = None, seeds: torch.Tensor | None = None) -> PlanOutput:
-        """Plan a batch: inputs (B, ...) -> PlanOutput with the selected (B, n, 3) and every candidate.
+        """Plan a batch in one forward: inputs (B, ...) -> PlanOutput with the selected (B, n, 3) and every
+        candidate.
 
-        Deterministic: the diffusion noise of scene i is drawn from a generator seeded with seeds[i] (default
-        0 for every scene), so a scene's plan does not depend on the batch it is in.
+        The diffusion noise of scene i is drawn from a generator seeded with seeds[i] (default
+        `input_seeds(inputs, self.uses_camera)`), so it does not depend on the batch. The network's numbers do,
+        at float rounding (CPU and GPU kernels choose their algorithm and blocking by the batch size; measured
+        in docs/cli.md), which the scorer's argmax can turn into another selected candidate on a near-tie:
+        `pipelines.evaluate.agents.PlannerAgent` therefore runs one scene per forward unless told otherwise.
 
         Args:
             candidate_set: vocab | refined | unified (None: the trained one).
             decision: the decision rule (None: the trained one).
             anchors: (K',) vocabulary indices to plan with (None: all K).
-            seeds: (B,) int64 per-scene noise seeds (e.g. `scene_seeds(tokens)`).
+            seeds: (B,) int64 per-scene noise seeds (None: `input_seeds` of the inputs).
         """
-        inputs = inputs.to(self.device)
         if isinstance(self.model, CdDrive):
             if seeds is None:
-                seeds = torch.zeros(inputs.batch_size, dtype=torch.int64)
+                seeds = input_seeds(inputs, self.uses_camera)
+            inputs = inputs.to(self.device)
             out = self.model(inputs, candidate_set=candidate_set, anchors=anchors, noise_seeds=seeds)
             return select(out, self.cfg, decision)
+        inputs = inputs.to(self.device)
         traj = self.model(inputs)
         traj = (traj.trajectory if isinstance(traj, TransfuserOutput) else traj).float()
         b = traj.shape[0]

@@ -49,6 +49,7 @@ def test_eval_constant_velocity_prints_the_table(world, cli_cache):
     (["--agent", "vocab-oracle"], "needs --vocab and --targets"),
     (["--agent", "human", "--checkpoint", "x.pt"], "takes no checkpoint"),
     (["--agent", "human", "--benchmark", "v3"], "unknown benchmark version"),
+    (["--agent", "constant-velocity", "--batched-forward"], "batched_forward for agent constant-velocity"),
 ])
 def test_bad_agent_flags(world, tmp_path, args, message):
     result = _run(world, tmp_path, "--out", str(tmp_path / "o"), *args)
