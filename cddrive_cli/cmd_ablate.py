@@ -36,6 +36,7 @@ def ablate_cmd(
     executor: str = opt.EXECUTOR,
     workers: int = opt.WORKERS,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
 ) -> None:
     """Train what is missing (resumable), evaluate each table row, print and write the tables."""
     section = read_toml(config).get("ablate")
@@ -47,7 +48,8 @@ def ablate_cmd(
     vocabulary = load_vocabulary(cfg.vocab).poses if cfg.vocab else None
     cache_dir = cache_dir or default_cache_dir(split, paths.maps_root, MetricCacheStageConfig(cfg.benchmark))
     result = run_ablate(cfg, split, paths.maps_root, out_dir, vocabulary=vocabulary, cache_dir=cache_dir,
-                        executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
+                        executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
+                                                max_retries=ray_max_retries),
                         progress=RichProgress(unit="scenes"))
     for name, table in result.tables.items():
         print_metric_table(table, full_table=result.paths.get(name))

@@ -47,6 +47,7 @@ def cache_features_cmd(
     executor: str = opt.EXECUTOR,
     workers: int = opt.WORKERS,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
     config: Optional[Path] = typer.Option(None, "--config",
                                           help="TOML file; its [cache_features] section sets FeatureConfig keys."),
 ) -> None:
@@ -59,7 +60,8 @@ def cache_features_cmd(
     resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
                              data_split=data_split)
     result = cache_features(resolved, paths.data_root, paths.maps_root, targets, vocabulary.poses, out_dir, cfg,
-                            executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
+                            executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
+                                                    max_retries=ray_max_retries),
                             progress=RichProgress(unit="logs"), vocab_interval_s=vocabulary.interval_s,
                             vocab_source=str(vocabulary.path))
     rows = [("scenes in the store", result.n_scenes), ("scenes built now", result.built_scenes),

@@ -45,6 +45,7 @@ def cache_metrics_cmd(
     workers: int = opt.WORKERS,
     threads_per_worker: int = opt.THREADS_PER_WORKER,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [cache_metrics] section sets defaults."),
 ) -> None:
     """Score every vocabulary entry in every scene; print the vocabulary's upper bound and mean sub-scores."""
@@ -60,10 +61,10 @@ def cache_metrics_cmd(
     cache_dir = cache_dir or default_cache_dir(resolved, paths.maps_root, cfg)
     result = cache_metrics(resolved, paths.maps_root, cache_dir, vocabulary.poses, out_dir, cfg,
                            executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
-                                                 threads_per_worker=threads_per_worker),
+                                                   max_retries=ray_max_retries, threads_per_worker=threads_per_worker),
                            progress=RichProgress(unit="logs"), vocab_source=str(vocabulary.path))
     render_targets(result, resolved.name, cfg.benchmark)
-    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget)
+    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget, failures=result.failures)
 
 
 def render_targets(result, split_name: str, benchmark: str) -> None:

@@ -43,6 +43,10 @@ def eval_cmd(
     name: Optional[str] = typer.Option(None, "--name", help="Row label in the table [the agent's name]."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:N or auto [cpu]."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Scenes per planner call [32]."),
+    batched_forward: Optional[bool] = typer.Option(None, "--batched-forward",
+                                                   help="Run the planner on a whole batch per forward: faster, but a "
+                                                        "scene's plan then depends on its batch at float rounding "
+                                                        "[one scene per forward, as under NAVSIM]."),
     candidate_set: Optional[str] = typer.Option(None, "--candidate-set", help="unified, vocab or refined [unified]."),
     num_candidates: Optional[int] = typer.Option(None, "--num-candidates", help="Keep the candidates of this many "
                                                                                 "anchors (seeded subset)."),
@@ -62,6 +66,7 @@ def eval_cmd(
     executor: str = opt.EXECUTOR,
     workers: int = opt.WORKERS,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [eval] section (and [eval.agent], "
                                                                  "[eval.bootstrap], [eval.submission]) sets defaults."),
 ) -> None:
@@ -80,7 +85,7 @@ def eval_cmd(
     spec = layer_config(AgentSpec, agent_toml, {"agent": agent, "checkpoint": None if checkpoint is None else str(checkpoint),
                                                 "targets": None if targets is None else str(targets), "device": device,
                                                 "candidate_set": candidate_set, "num_candidates": num_candidates,
-                                                "name": name})
+                                                "name": name, "batched_forward": batched_forward})
     paths = DataPaths.resolve(data_root, maps_root, splits_dir)
     resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
                              data_split=data_split)
@@ -89,7 +94,8 @@ def eval_cmd(
     the_agent = build_agent(spec, cfg.benchmark, vocabulary=vocabulary, features=store)
     cache_dir = cache_dir or default_cache_dir(resolved, paths.maps_root, MetricCacheStageConfig(cfg.benchmark))
     result = run_eval(resolved, paths.maps_root, cache_dir, out_dir, the_agent, cfg, features=store,
-                      executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address),
+                      executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
+                                              max_retries=ray_max_retries),
                       progress=RichProgress(unit="scenes"),
                       inputs={"checkpoint": spec.checkpoint, "features": None if features is None else str(features),
                               "targets": spec.targets, "vocab": None if vocab is None else str(vocab)})

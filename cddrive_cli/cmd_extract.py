@@ -37,6 +37,7 @@ def extract(
     workers: int = opt.WORKERS,
     threads_per_worker: int = opt.THREADS_PER_WORKER,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [extract] section sets defaults."),
 ) -> None:
     """Write one row per scene token: 8 future poses in the current rear-axle frame, history, ego state."""
@@ -48,7 +49,7 @@ def extract(
                              data_split=data_split)
     result = run_extract(resolved, out_path, cfg,
                          executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
-                                                 threads_per_worker=threads_per_worker),
+                                                 max_retries=ray_max_retries, threads_per_worker=threads_per_worker),
                          progress=RichProgress(unit="logs"))
     rows = [("scenes", result.n_scenes), ("logs", result.n_logs), ("failures", len(result.failures))]
     rows += [(f"command {name}", count) for name, count in result.command_counts.items()]
@@ -58,4 +59,5 @@ def extract(
     print_failures(result.failures, result.failures_path)
     print_path("trajectories", result.out)
     print_path("manifest", result.manifest_path)
-    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget, "scenes or logs")
+    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget, "scenes or logs",
+                     failures=result.failures)

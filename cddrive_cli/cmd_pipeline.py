@@ -115,18 +115,19 @@ def pipeline(
                                                                "workers": workers, "until": until,
                                                                "max_failures": max_failures})
     budget = FailureBudget.parse(pcfg.max_failures)
-    checks: list[tuple[int, int, str]] = []  # (failed, attempted, what) per stage
+    checks: list[tuple[int, int, str, list]] = []  # (failed, attempted, what, failures) per stage
     names = {r.name: Path() for r in _runs(toml, config)}
     for a in pcfg.eval_agents:  # refused before anything runs
         _eval_spec(a, names, Path())
     _run_stages(config, toml, pcfg, fresh, checks)
-    for n_failed, n_attempted, what in checks:
-        exit_on_failures(n_failed, n_attempted, budget, what)
+    for n_failed, n_attempted, what, failures in checks:
+        exit_on_failures(n_failed, n_attempted, budget, what, failures)
 
 
 def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
-                checks: list[tuple[int, int, str]]) -> None:
-    """The stages up to `pcfg.until`; appends (failed, attempted, what) of each sharded stage to `checks`."""
+                checks: list[tuple[int, int, str, list]]) -> None:
+    """The stages up to `pcfg.until`; appends (failed, attempted, what, failures) of each sharded stage to
+    `checks`."""
     executor = ExecutorConfig(kind=pcfg.executor, workers=pcfg.workers)
     base = Path(pcfg.out_dir)
     last = STAGES.index(pcfg.until) + 1
@@ -144,7 +145,7 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
                 err.print(f"      resumed an interrupted run: {summary['resumed_logs']} logs were already done")
             print_failures(summary["failures"], root / "failures.parquet")
             checks.append((len(summary["failures"]), summary["counts"]["logs"] + len(summary["failures"]),
-                           "synthetic logs"))
+                           "synthetic logs", list(summary["failures"])))
         maps_root = root / "maps"
     else:
         root = Path(pcfg.data_root)
@@ -159,7 +160,8 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
     ecfg = layer_config(ExtractConfig, toml.get("extract"))
     extracted = run_extract(vocab_split, expert, ecfg, executor=executor, progress=RichProgress("logs"))
     print_failures(list(extracted.failures), extracted.failures_path)
-    checks.append((len(extracted.failures), extracted.n_scenes + len(extracted.failures), "extracted scenes"))
+    checks.append((len(extracted.failures), extracted.n_scenes + len(extracted.failures), "extracted scenes",
+                   list(extracted.failures)))
     out.print(f"expert trajectories: {extracted.n_scenes} scenes from {extracted.n_logs} logs -> {expert}")
     if last == 2:
         return
@@ -190,7 +192,8 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
                                 executor=executor, progress=RichProgress(unit="logs"),
                                 vocab_source=str(built.vocabulary_path))
         render_targets(targets, split.name, v)
-        checks.append((len(targets.failures), targets.n_scenes + len(targets.failures), f"{split.name} metric targets"))
+        checks.append((len(targets.failures), targets.n_scenes + len(targets.failures), f"{split.name} metric targets",
+                       list(targets.failures)))
     if last == 4:
         return
 
@@ -205,7 +208,7 @@ def _run_stages(config: Path, toml: dict, pcfg: PipelineConfig, fresh: bool,
                                      vocab_source=str(built.vocabulary_path))
         print_failures(built_store.failures, built_store.failures_path)
         checks.append((len(built_store.failures), built_store.n_scenes + len(built_store.failures),
-                       f"{split.name} feature scenes"))
+                       f"{split.name} feature scenes", list(built_store.failures)))
         out.print(f"feature store: {built_store.n_scenes} scenes ({built_store.n_shards_built} shards built, "
                   f"{built_store.n_shards_reused} reused, cameras {'on' if built_store.cameras else 'off'}) "
                   f"-> {stores[role]}")

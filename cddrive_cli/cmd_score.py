@@ -42,6 +42,7 @@ def score_cmd(
     workers: int = opt.WORKERS,
     threads_per_worker: int = opt.THREADS_PER_WORKER,
     ray_address: Optional[str] = opt.RAY_ADDRESS,
+    ray_max_retries: int = opt.RAY_MAX_RETRIES,
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file; its [score] section sets defaults."),
 ) -> None:
     """Write per-candidate sub-scores and print the mean of each sub-score and of the score."""
@@ -54,7 +55,7 @@ def score_cmd(
                              data_split=data_split)
     result = score_file(resolved, paths.maps_root, cache_dir, trajectories, out_path, cfg,
                         executor=ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address,
-                                                 threads_per_worker=threads_per_worker),
+                                                max_retries=ray_max_retries, threads_per_worker=threads_per_worker),
                         progress=RichProgress(unit="scenes"))
     rows = [(name, mean, result.scenes_per_mean.get(name, result.n_scenes)) for name, mean in result.means.items()]
     render_table(f"{cfg.benchmark} scores on {resolved.name}: {result.n_scenes} scenes, {result.n_rows} rows",
@@ -62,4 +63,4 @@ def score_cmd(
     print_failures(result.failures, result.failures_path)
     print_path("metric cache", result.cache_dir)
     print_path(f"scores ({result.elapsed_s:.1f} s)", result.out_path)
-    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget)
+    exit_on_failures(len(result.failures), result.n_scenes + len(result.failures), budget, failures=result.failures)

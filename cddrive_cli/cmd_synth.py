@@ -63,4 +63,5 @@ def synth(
     err.print(summary["note"])
     print_failures(summary["failures"], root / "failures.parquet")
     out.print(f"export OPENSCENE_DATA_ROOT={summary['root']} NUPLAN_MAPS_ROOT={summary['maps_root']}")
-    exit_on_failures(len(summary["failures"]), c["logs"] + len(summary["failures"]), budget, "logs")
+    exit_on_failures(len(summary["failures"]), c["logs"] + len(summary["failures"]), budget, "logs",
+                     failures=summary["failures"])

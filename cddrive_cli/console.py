@@ -6,6 +6,9 @@ Exit codes (every command; README "Exit codes"):
     2    bad input or usage: a typed error naming the file, value or scene -- including a run in which no
          item succeeded (the first failure is the headline)
     3    the run finished and wrote its outputs, but more items failed than --max-failures allows
+    4    the infrastructure failed, not the input: a worker or node lost (Ray out of retries, a pool worker
+         killed, e.g. for memory), or a local Ray cluster that did not start; finished outputs are kept and
+         rerunning the same command does the rest. --max-failures does not cover these items.
     130  interrupted by SIGINT or SIGTERM (finished shards are kept; rerunning resumes where a stage can)
 """
 from __future__ import annotations
@@ -31,8 +34,8 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress as RichProgre
 from rich.table import Table
 from rich.text import Text
 
-from pipelines.core.errors import CddriveError
-from pipelines.core.failures import FailureBudget
+from pipelines.core.errors import CddriveError, InfrastructureError
+from pipelines.core.failures import FailureBudget, is_infrastructure
 from pipelines.evaluate.tables import Table as MetricTable, display_rows, table_blocks, table_note
 
 out = Console(soft_wrap=True)
@@ -41,6 +44,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILURES = 3
+EXIT_INFRASTRUCTURE = 4
 EXIT_INTERRUPTED = 130
 
 
@@ -101,23 +105,30 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
+#: the signal `interrupts_as_exceptions` last turned into an exception (None before any)
+received_signal: list[int | None] = [None]
+
+
 @contextlib.contextmanager
 def interrupts_as_exceptions() -> Iterator[None]:
     """Within the block, the first SIGTERM or SIGINT raises `Interrupted` (stages then stop their workers and
     keep what is finished); a second one exits at once (workers notice their parent is gone and exit too).
 
     A SIGINT that the process inherited as ignored (a background job of a shell script) stays ignored.
-    Outside the main thread (no signal handlers there) the block runs unchanged.
+    Outside the main thread (no signal handlers there) the block runs unchanged. The signal received is kept in
+    `received_signal` (Ray turns any exception of a handler run inside its calls into a plain KeyboardInterrupt).
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     state = {"fired": False}
+    received_signal[0] = None
 
     def handler(signum, frame):  # noqa: ARG001
         if state["fired"]:
             os._exit(EXIT_INTERRUPTED)
         state["fired"] = True
+        received_signal[0] = signum
         raise Interrupted(signum)
 
     wanted = [signal.SIGTERM]
@@ -135,9 +146,9 @@ DEFAULT_INTERRUPT_NOTE = "no half-written output was left"
 
 
 def handle_errors(fn: F | None = None, *, on_interrupt: str = DEFAULT_INTERRUPT_NOTE) -> Any:
-    """Decorator of a command: CddriveError -> its message and exit 2 (no traceback); SIGINT / SIGTERM ->
-    exit 130 with `on_interrupt` (what was kept, whether a rerun resumes). Use as `@handle_errors` or
-    `@handle_errors(on_interrupt="...")`."""
+    """Decorator of a command: CddriveError -> its message and exit 2 (no traceback), InfrastructureError (a lost
+    worker, ...) -> exit 4; SIGINT / SIGTERM -> exit 130 with `on_interrupt` (what was kept, whether a rerun
+    resumes). Use as `@handle_errors` or `@handle_errors(on_interrupt="...")`."""
 
     def decorate(func: F) -> F:
         @functools.wraps(func)
@@ -147,9 +158,13 @@ def handle_errors(fn: F | None = None, *, on_interrupt: str = DEFAULT_INTERRUPT_
                     return func(*args, **kwargs)
             except CddriveError as exc:
                 err.print(f"[bold red]error[/]: {type(exc).__name__}: {escape(str(exc))}", highlight=False)
-                raise typer.Exit(code=EXIT_BAD_INPUT) from None
+                infra = isinstance(exc, InfrastructureError)
+                raise typer.Exit(code=EXIT_INFRASTRUCTURE if infra else EXIT_BAD_INPUT) from None
             except KeyboardInterrupt as exc:
-                name = exc.args[0] if isinstance(exc, Interrupted) else "SIGINT"
+                if isinstance(exc, Interrupted):
+                    name = exc.args[0]
+                else:  # a plain KeyboardInterrupt: Ctrl-C, or our exception re-raised as one by Ray
+                    name = signal.Signals(received_signal[0] or signal.SIGINT).name
                 err.print(f"[yellow]interrupted[/] ({name}): {escape(on_interrupt)}", highlight=False)
                 raise typer.Exit(code=EXIT_INTERRUPTED) from None
 
@@ -158,8 +173,19 @@ def handle_errors(fn: F | None = None, *, on_interrupt: str = DEFAULT_INTERRUPT_
     return decorate(fn) if fn is not None else decorate
 
 
-def exit_on_failures(n_failed: int, n_attempted: int, budget: FailureBudget, what: str = "scenes") -> None:
-    """Exit 3 (after the outputs were written) when more items failed than `--max-failures` allows."""
+def exit_on_failures(n_failed: int, n_attempted: int, budget: FailureBudget, what: str = "scenes",
+                     failures: Sequence[Any] = ()) -> None:
+    """Exit 4 (after the outputs were written) when any of `failures` is the infrastructure's (a lost worker: not
+    the input's, so --max-failures does not cover it, and a rerun does the rest); else exit 3 when more items
+    failed than `--max-failures` allows."""
+    lost = [f for f in failures if is_infrastructure(f)]
+    if lost:
+        first = lost[0]
+        err.print(f"[bold red]{len(lost)} item(s) ({n_attempted} {what} attempted) were lost to the infrastructure, "
+                  f"not their input: {first.error_type}: {escape(first.reason)}[/] ({escape(first.item)}; exit code "
+                  f"{EXIT_INFRASTRUCTURE}). Finished outputs are kept: rerun the same command to do the rest.",
+                  highlight=False)
+        raise typer.Exit(code=EXIT_INFRASTRUCTURE)
     if budget.exceeded(n_failed, n_attempted):
         err.print(f"[bold red]{n_failed} of {n_attempted} {what} failed[/], more than --max-failures {budget} "
                   f"allows ({budget.allowed(n_attempted)}): exit code {EXIT_FAILURES}. The outputs hold the "

@@ -21,4 +21,11 @@ EXECUTOR = typer.Option("process", "--executor", help="process (local pool), ser
 WORKERS = typer.Option(0, "--workers", help="Parallel workers (0 = one per core).")
 THREADS_PER_WORKER = typer.Option(0, "--threads-per-worker", help="BLAS / OpenMP threads of each worker (0 = cores "
                                                                   "// workers, so the workers share the cores).")
-RAY_ADDRESS = typer.Option(None, "--ray-address", help="Ray cluster to join (with --executor ray).")
+RAY_ADDRESS = typer.Option(None, "--ray-address", help="Ray cluster (with --executor ray): host:port of a running "
+                                                         "cluster's head, auto (the cluster `ray start` left running "
+                                                         "here) or local (a new one for this run) [$RAY_ADDRESS, else "
+                                                         "the cluster `ray start` left running here, else a new local "
+                                                         "one].")
+RAY_MAX_RETRIES = typer.Option(3, "--ray-max-retries", help="Reruns of a Ray task whose worker or node was lost (died, "
+                                                            "killed for memory); a task's own errors are never "
+                                                            "retried [3].")

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 
 class CddriveError(Exception):
-    """Base class of every error cddrive raises on purpose (the CLI turns these into exit code 2)."""
+    """Base class of every error cddrive raises on purpose (the CLI turns these into exit code 2, the
+    infrastructure's into 4)."""
 
     def __init__(self, what: str, *, expected: str | None = None, fix: str | None = None):
         self.what = what
@@ -43,3 +44,13 @@ class ManifestMismatchError(CddriveError):
 
 class EmptySelectionError(CddriveError):
     """A filter, split or selection matched nothing."""
+
+
+class InfrastructureError(CddriveError):
+    """The machinery running the work failed, not its input: a worker or node lost, a task out of retries, a
+    worker killed for memory, a cluster that did not start. The CLI exits 4; a rerun resumes."""
+
+
+class WorkerLostError(InfrastructureError):
+    """A worker (a pool process or a Ray worker) died while running a task: killed (e.g. for memory), crashed, or
+    its node lost; Ray retried the task `max_retries` times first."""

@@ -6,6 +6,10 @@ Stages collect them and write `failures.parquet` next to their outputs; the CLI 
 How many failures a run may have before it counts as failed is a `FailureBudget` (`--max-failures`):
 a count (`10`) or a percentage of the attempted items (`2%`). When no item succeeded at all, stages raise
 `no_success_error` instead: the first failure's error, as its headline.
+
+A failure is bad input unless its type says otherwise: the executors record tasks lost to the infrastructure (a
+worker or node died, a task out of Ray's retries, a worker killed for memory) as `WorkerLostError` /
+`InfrastructureError`, and `is_infrastructure` tells those apart (the CLI exits 4 for them, not 2 or 3).
 """
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .atomic import atomic_path
-from .errors import CddriveError, ConfigError, DataFormatError
+from .errors import CddriveError, ConfigError, DataFormatError, InfrastructureError, WorkerLostError
 
 FAILURES_NAME = "failures.parquet"
 FAILURE_SCHEMA = pa.schema([("stage", pa.string()), ("item", pa.string()), ("error_type", pa.string()),
@@ -63,12 +67,30 @@ def _error_classes() -> dict[str, type[CddriveError]]:
     return out
 
 
+#: Types other than ours that mean a lost worker, as failures files of older runs recorded them.
+_WORKER_LOST_TYPES = ("BrokenProcessPool", "WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError")
+
+
+def _error_class(failure: Failure) -> type[CddriveError]:
+    if failure.error_type in _WORKER_LOST_TYPES:
+        return WorkerLostError
+    return _error_classes().get(failure.error_type, DataFormatError)
+
+
+def is_infrastructure(failure: Failure) -> bool:
+    """Whether the failure is the infrastructure's (a lost worker or node, a task out of retries), not its input's."""
+    return issubclass(_error_class(failure), InfrastructureError)
+
+
 def error_of(failure: Failure, note: str = "") -> CddriveError:
-    """A typed error standing for a recorded failure: the same class when it is one of ours (else
-    DataFormatError) and the failure's reason as its message (it already holds its expected / fix parts),
-    followed by `note`."""
-    cls = _error_classes().get(failure.error_type, DataFormatError)
-    return cls(failure.reason + (f" ({note})" if note else ""))
+    """A typed error standing for a recorded failure: the same class when it is one of ours (a lost worker's
+    when it names one: `WorkerLostError`; anything else is DataFormatError) and the failure's reason as its
+    message (it already holds its expected / fix parts), followed by `note`."""
+    cls = _error_class(failure)
+    reason = failure.reason
+    if cls is not _error_classes().get(failure.error_type) and not reason.startswith(failure.error_type):
+        reason = f"{failure.error_type}: {reason}"  # name the recorded type when the class is not it
+    return cls(reason + (f" ({note})" if note else ""))
 
 
 def no_success_error(failures: Sequence[Failure], what: str, listed_in: str | Path | None = None) -> CddriveError:

@@ -1,8 +1,9 @@
 """Manifests between stages.
 
 Every stage writes `manifest.json` next to its outputs: stage name, cddrive version, the resolved
-config and its hash, the inputs it read, key dimensions (K, n, dt, ...), and counts. The next stage
-reads it with `read_manifest` and `require`, which say exactly what does not match.
+config and its hash, the inputs it read, key dimensions (K, n, dt, ...), and counts; when the process
+ran tasks on Ray, also `ray_cluster` (address, joined or started, how it was chosen, nodes, CPUs, Ray
+version). The next stage reads it with `read_manifest` and `require`, which say exactly what does not match.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Any, Callable
 from .atomic import write_json_atomic
 from .config import config_hash, config_to_dict
 from .errors import DataFormatError, ManifestMismatchError, MissingDataError
+from .executors import ray_cluster
 
 MANIFEST_NAME = "manifest.json"
 CDDRIVE_VERSION = "0.1.0"
@@ -31,6 +33,7 @@ class Manifest:
     dims: dict[str, Any] = field(default_factory=dict)
     counts: dict[str, Any] = field(default_factory=dict)
     created: str = ""
+    ray_cluster: dict[str, Any] | None = None
 
     def require(self, *, stage: str | None = None, source: Path | None = None, fix: str | None = None,
                 **dims: Any) -> None:
@@ -63,6 +66,9 @@ def write_manifest(directory: str | Path, stage: str, config: Any, *, inputs: di
         "counts": counts or {},
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    cluster = ray_cluster()
+    if cluster is not None:  # provenance of a Ray run (a process-pool run writes no such key)
+        payload["ray_cluster"] = cluster
     return write_json_atomic(Path(directory) / name, payload)
 
 

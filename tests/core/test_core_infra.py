@@ -91,13 +91,15 @@ def test_failures_file_round_trip(tmp_path):
     assert read_failures(tmp_path / "empty.parquet") == []
 
 
+@pytest.mark.ray
 def test_ray_executor_when_installed():
     """The optional Ray engine gives the same outcomes as the process pool (skipped without `cddrive[ray]`)."""
     import math
 
     ray = pytest.importorskip("ray")
-    try:  # a function Ray workers can import (test modules are not on their path)
-        out = dict(run_tasks(math.sqrt, [0.0, 1.0, 4.0, -1.0], ExecutorConfig(kind="ray", workers=2)))
+    try:  # a function Ray workers can import (test modules are not on their path); a cluster of its own
+        out = dict(run_tasks(math.sqrt, [0.0, 1.0, 4.0, -1.0], ExecutorConfig(kind="ray", workers=2,
+                                                                             ray_address="local")))
     finally:
         ray.shutdown()
     assert {k: v for k, v in out.items() if k >= 0} == {0.0: 0.0, 1.0: 1.0, 4.0: 2.0}
@@ -136,3 +138,42 @@ def test_no_success_error_keeps_the_first_failures_type_and_message():
     assert isinstance(err, MissingMapError)
     assert str(err).startswith("scene a: no map us-ma-boston") and "2 failure(s)" in str(err)
     assert "x/failures.parquet" in str(err)
+
+
+def test_failures_of_lost_workers_are_infrastructure_never_bad_input():
+    from pipelines.core.errors import DataFormatError, InfrastructureError, WorkerLostError
+    from pipelines.core.failures import error_of, is_infrastructure, no_success_error
+
+    lost = Failure("metric-cache", "log_a", "WorkerLostError", "WorkerCrashedError: the Ray worker died; fix: rerun")
+    err = no_success_error([lost], "scene", "x/failures.parquet")
+    assert isinstance(err, WorkerLostError) and isinstance(err, InfrastructureError)
+    assert str(err).startswith("WorkerCrashedError: the Ray worker died") and "no scene succeeded" in str(err)
+    # failures files of older runs recorded Ray's or the pool's own type names
+    for name in ("WorkerCrashedError", "BrokenProcessPool", "NodeDiedError"):
+        old = Failure("metric-cache", "log_a", name, "the worker died")
+        assert is_infrastructure(old)
+        assert isinstance(error_of(old), WorkerLostError) and str(error_of(old)).startswith(f"{name}: ")
+    # anything else of not ours is still bad input, and the headline names its real type
+    bad = Failure("metric-cache", "log_b", "ValueError", "scene b: boom")
+    assert not is_infrastructure(bad)
+    assert type(error_of(bad)) is DataFormatError and str(error_of(bad)).startswith("ValueError: scene b: boom")
+
+
+def test_manifests_record_the_ray_cluster_of_the_run(tmp_path, monkeypatch):
+    import json
+    import sys
+    import types
+
+    from pipelines.core import executors
+
+    write_manifest(tmp_path / "pool", "stage-x", Cfg())
+    assert "ray_cluster" not in json.loads((tmp_path / "pool" / "manifest.json").read_text())
+    cluster = {"address": "10.0.0.5:6379", "how": "joined", "source": "--ray-address", "nodes": 2, "cpus": 32,
+               "ray_version": "2.x", "max_retries": 3}
+    monkeypatch.setattr(executors, "_RAY_CLUSTER", cluster)
+    write_manifest(tmp_path / "after", "stage-x", Cfg())  # Ray no longer connected (or never imported)
+    assert "ray_cluster" not in json.loads((tmp_path / "after" / "manifest.json").read_text())
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: True))  # connected
+    write_manifest(tmp_path / "ray", "stage-x", Cfg())
+    assert json.loads((tmp_path / "ray" / "manifest.json").read_text())["ray_cluster"] == cluster
+    assert read_manifest(tmp_path / "ray").ray_cluster == cluster

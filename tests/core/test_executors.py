@@ -1,5 +1,7 @@
 """The process pool as users run it: workers limit their BLAS threads (also when the forkserver imported numpy
-before them), and stop at once when the consumer stops early."""
+before them), stop at once when the consumer stops early, and a killed worker is a lost worker (not bad input);
+Ray's address by Ray's convention, a wrong one refused in seconds, Ray's system errors typed as the
+infrastructure's (without a Ray cluster: those runs are in tests/cli/test_cli_ray.py)."""
 from __future__ import annotations
 
 import os
@@ -8,6 +10,7 @@ import sys
 import textwrap
 import time
 from contextlib import closing
+from pathlib import Path
 
 import pytest
 
@@ -89,3 +92,98 @@ def test_serial_runs_are_limited_only_when_asked():
     assert limited[0] in ([1], [])
     assert _blas_threads(None) == before  # restored after the run
     assert dict(run_tasks(_blas_threads, [0], ExecutorConfig(kind="serial")))[0] == before
+
+
+# --------------------------------------------------------------------------------------------------
+# lost workers and Ray's address (issue 30); the runs on a real Ray cluster are in tests/cli/test_cli_ray.py
+# --------------------------------------------------------------------------------------------------
+
+def _die(x: int) -> int:
+    if x == 1:
+        os.kill(os.getpid(), 9)  # as the out-of-memory killer would
+    time.sleep(0.5)
+    return x
+
+
+def test_a_killed_pool_worker_is_a_lost_worker_not_bad_input():
+    from pipelines.core.errors import InfrastructureError, WorkerLostError
+
+    out = dict(run_tasks(_die, [0, 1, 2, 3], ExecutorConfig(workers=2)))
+    lost = [v for v in out.values() if isinstance(v, BaseException)]
+    assert lost and all(isinstance(v, WorkerLostError) and isinstance(v, InfrastructureError) for v in lost)
+    assert str(lost[0]).startswith("BrokenProcessPool: a worker process died")
+    assert "fix: check the memory" in str(lost[0])
+
+
+def test_ray_address_follows_rays_convention(tmp_path):
+    from pipelines.core.errors import ConfigError
+    from pipelines.core.executors import ray_address_file, resolve_ray_address
+
+    none = tmp_path / "nothing"
+    recorded = tmp_path / "ray_current_cluster"
+    recorded.write_text("10.0.0.5:6379\n")
+    # an explicit address wins over everything; `local` always starts a new cluster
+    assert resolve_ray_address("h:1", {"RAY_ADDRESS": "e:2"}, recorded).address == "h:1"
+    assert resolve_ray_address("local", {"RAY_ADDRESS": "e:2"}, recorded).address is None
+    # no address: RAY_ADDRESS, then the cluster `ray start` left running, then a new local one
+    assert resolve_ray_address(None, {"RAY_ADDRESS": "e:2"}, recorded).address == "e:2"
+    left = resolve_ray_address(None, {}, recorded)
+    assert left.address == "10.0.0.5:6379" and "`ray start` left running" in left.source
+    new = resolve_ray_address(None, {}, none)
+    assert new.address is None and not new.joins and "no RAY_ADDRESS" in new.source
+    assert resolve_ray_address(None, {"RAY_ADDRESS": "local"}, recorded).address is None
+    # auto: a running cluster or an error saying how to start one
+    assert resolve_ray_address("auto", {}, recorded).address == "10.0.0.5:6379"
+    with pytest.raises(ConfigError, match="found no running Ray cluster.*ray start --head"):
+        resolve_ray_address("auto", {}, none)
+    # where `ray start` records it, as Ray looks for it
+    assert ray_address_file({"RAY_TMPDIR": "/x"}) == Path("/x/ray/ray_current_cluster")
+
+
+def test_an_unreachable_ray_address_is_a_config_error_at_once():
+    import socket
+
+    from pipelines.core.errors import ConfigError
+    from pipelines.core.executors import RayTarget, probe_ray_address
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError) as info:
+        probe_ray_address(RayTarget(f"127.0.0.1:{port}", "--ray-address"))
+    assert time.monotonic() - t0 < 5
+    text = str(info.value)
+    assert f"cannot reach a Ray cluster at 127.0.0.1:{port} (from --ray-address): connection refused" in text
+    assert "ray start --head" in text and "ray status" in text
+    with pytest.raises(ConfigError, match="expected: host:port"):
+        probe_ray_address(RayTarget("headnode", "RAY_ADDRESS"))
+    with socket.socket() as s:  # something listening passes the check
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        probe_ray_address(RayTarget(f"127.0.0.1:{s.getsockname()[1]}", "--ray-address"))
+
+
+def test_ray_missing_is_one_config_error_with_the_fix(monkeypatch):
+    from pipelines.core.errors import ConfigError
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(ConfigError, match=r"needs Ray installed; fix: pip install 'cddrive\[ray\]'"):
+        list(run_tasks(abs, [1, 2], ExecutorConfig(kind="ray")))
+
+
+def test_rays_system_errors_become_infrastructure_errors():
+    from pipelines.core.errors import InfrastructureError, WorkerLostError
+    from pipelines.core.executors import ray_infrastructure_error
+
+    WorkerCrashedError = type("WorkerCrashedError", (Exception,), {})  # Ray's names, without Ray
+    ObjectLostError = type("ObjectLostError", (Exception,), {})
+    lost = ray_infrastructure_error(WorkerCrashedError("The worker died unexpectedly.\nmore"), 3)
+    assert isinstance(lost, WorkerLostError)
+    assert str(lost).startswith("WorkerCrashedError: the Ray worker running this task died (killed or crashed), on "
+                                "each of its 4 attempts (--ray-max-retries 3); Ray: The worker died unexpectedly.")
+    assert "only attempt" in str(ray_infrastructure_error(WorkerCrashedError("x"), 0))
+    other = ray_infrastructure_error(ObjectLostError("gone"), 3)
+    assert type(other) is InfrastructureError and str(other).startswith("ObjectLostError: ")
+    with pytest.raises(Exception, match="max_retries = -1"):
+        ExecutorConfig(max_retries=-1)
