@@ -40,7 +40,7 @@ from .context import STATE_SIZE, SceneType, ScoringContext
 from .metrics import box_corners, polygons_from_corners
 from pipelines.core.geometry import normalize_angle
 
-from .route import PDMPath, parallel_path
+from .route import PATH_MIN_DISTANCE_M, PDMPath, parallel_path
 
 VEHICLE, PEDESTRIAN, BICYCLE = "vehicle", "pedestrian", "bicycle"
 DYNAMIC_TYPES = (VEHICLE, PEDESTRIAN, BICYCLE)
@@ -157,7 +157,7 @@ class Forecast:
         self._corners0 = box_corners(self.obj_boxes)
         n_maps = (config.observation_steps + config.observation_sample_res) // config.observation_sample_res
         self.n_maps = n_maps
-        self._polys: dict[int, np.ndarray] = {}
+        self._all_polys: np.ndarray | None = None
         self._trees: dict[int, shapely.STRtree] = {}
 
         # collided tracks: intersecting the t0 ego footprint (red lights only when the ego lies within)
@@ -180,11 +180,21 @@ class Forecast:
         return float(local_idx * self.config.observation_sample_res) * self.config.interval_s
 
     def polygons(self, local_idx: int) -> np.ndarray:
-        if local_idx not in self._polys:
-            corners = self._corners0 + self.delta_t(local_idx) * self.obj_dxy[:, None, :]
-            objs = polygons_from_corners(corners) if self.n_obj else np.zeros(0, dtype=object)
-            self._polys[local_idx] = np.concatenate([objs, self.red_polys]).astype(object)
-        return self._polys[local_idx]
+        """(n_poly,) the forecast's polygons at a map index: objects, then red lights."""
+        return self.all_polygons()[local_idx]
+
+    def all_polygons(self) -> np.ndarray:
+        """(n_maps, n_poly) the polygons of every map index, built at once (shapely objects shared)."""
+        if self._all_polys is None:
+            dt = np.arange(self.n_maps, dtype=np.float64) * float(self.config.observation_sample_res)
+            dt = dt * self.config.interval_s  # (n_maps,) as delta_t
+            out = np.empty((self.n_maps, self.n_obj + len(self.red_polys)), dtype=object)
+            if self.n_obj:
+                corners = self._corners0[None] + dt[:, None, None, None] * self.obj_dxy[None, :, None, :]
+                out[:, :self.n_obj] = polygons_from_corners(corners)  # (n_maps, n_obj)
+            out[:, self.n_obj:] = self.red_polys[None, :]
+            self._all_polys = out
+        return self._all_polys
 
     def tree(self, local_idx: int) -> shapely.STRtree:
         if local_idx not in self._trees:
@@ -199,7 +209,7 @@ class Forecast:
 
 
 def _idm_propagate(prev: np.ndarray, lead: np.ndarray, target_v: np.ndarray, cfg: PDMClosedConfig) -> np.ndarray:
-    """One explicit-Euler IDM step (BatchIDMPolicy.propagate).
+    """One explicit-Euler IDM step (BatchIDMPolicy.propagate); callers silence floating-point warnings.
 
     Args:
         prev: (B, 2) progress, velocity; lead: (B, 3) progress, velocity, rear length; target_v: (B,).
@@ -209,11 +219,10 @@ def _idm_propagate(prev: np.ndarray, lead: np.ndarray, target_v: np.ndarray, cfg
     x, v = prev[:, 0], prev[:, 1]
     x_lead, v_lead, l_r = lead[:, 0], lead[:, 1], lead[:, 2]
     a, b, s0, T = cfg.accel_max_mps2, cfg.decel_max_mps2, cfg.min_gap_to_lead_agent_m, cfg.headway_time_s
-    with np.errstate(all="ignore"):
-        s_star = s0 + v * T + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
-        s_alpha = np.maximum(x_lead - x - l_r, s0)
-        v_dot = a * (1 - (v / target_v) ** cfg.acceleration_exponent - (s_star / s_alpha) ** 2)
-    v_dot = np.clip(v_dot, -b, a)
+    s_star = s0 + v * T + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
+    s_alpha = np.maximum(x_lead - x - l_r, s0)
+    v_dot = a * (1 - (v / target_v) ** cfg.acceleration_exponent - (s_star / s_alpha) ** 2)
+    v_dot = np.minimum(np.maximum(v_dot, -b), a)  # np.clip(v_dot, -b, a), NaN kept
     out = np.empty_like(prev)
     out[:, 0] = x + cfg.interval_s * v
     out[:, 1] = v + cfg.interval_s * v_dot
@@ -270,92 +279,250 @@ def choice_unstable(normed: Any, proposals: np.ndarray, best: int, pdm_config: A
     return bool(np.any(other & (near | overlap)))
 
 
+def _ego_polygons(poses: np.ndarray, cfg: PDMClosedConfig) -> np.ndarray:
+    """(R,) ego polygons at (R, 3) rear-axle poses: `polygons_from_corners(box_corners(ego_boxes(...)))` with
+    the same arithmetic, the trigonometry shared by the four corners."""
+    h = poses[:, 2]
+    d = cfg.ego_rear_axle_to_center_m
+    c, s = np.cos(h), np.sin(h)
+    center = np.stack([poses[:, 0] + d * c, poses[:, 1] + d * s], axis=-1)  # (R, 2) as ego_boxes
+    hl = 2 * cfg.ego_half_length_m * np.ones(1) / 2.0  # box_corners' halves of ego_boxes' sizes
+    hw = 2 * cfg.ego_half_width_m * np.ones(1) / 2.0
+    lon = np.concatenate([hl, -hl, -hl, hl])  # FL, RL, RR, FR
+    lat = np.concatenate([hw, hw, -hw, -hw])
+    h90 = h + np.pi / 2.0
+    c90, s90 = np.cos(h90)[:, None], np.sin(h90)[:, None]
+    dx = lat * c90 + lon * c[:, None]  # (R, 4), as _translate_lon_lat
+    dy = lat * s90 + lon * s[:, None]
+    ring = np.empty((len(h), 5, 2))
+    ring[:, :4, 0] = center[:, :1] + dx
+    ring[:, :4, 1] = center[:, 1:] + dy
+    ring[:, 4] = ring[:, 0]
+    return shapely.polygons(ring)
+
+
 class _Generator:
+    """PDM-Closed's proposals (PDMGenerator + BatchIDMPolicy) as array operations over the proposals.
+
+    Rows are proposals p = lateral * n_long + longitudinal; a run advances a contiguous set of rows grouped
+    by path (G groups of M rows; the rows of a group share one path and, as upstream, one leading-agent
+    buffer). Time stays a loop: the leading agent of step t is found from the poses of step t - 1.
+
+    Leading-agent candidates of every (path, map index) are found once, before the loop: the forecast's
+    polygons of all map indices in one STRtree, queried with the three corridors (upstream's predicate,
+    `intersects` of the prepared corridor), the collided ones removed, their centroids projected on the path.
+    The nearest candidate ahead is the first minimum of the distances in upstream's order, the order of the
+    map index's own STRtree query: that order is only looked up when two candidates tie.
+    """
+
     def __init__(self, paths: list[PDMPath], forecast: Forecast, initial_state: np.ndarray, target_v: np.ndarray,
                  cfg: PDMClosedConfig):
         self.paths, self.fc, self.cfg = paths, forecast, cfg
         n_long = len(target_v)
         self.n_long = n_long
-        n = len(paths) * n_long
+        n_lat = len(paths)
+        n = n_lat * n_long
         steps = cfg.trajectory_steps + 1
         self.states = np.zeros((n, steps, 3))
         self.idm = np.zeros((n, steps, 2))
         self.lead = np.zeros((n, steps, 3))
-        self.target_v = np.tile(np.asarray(target_v, dtype=np.float64), len(paths))
+        self.target_v = np.tile(np.asarray(target_v, dtype=np.float64), n_lat)
         self.max_target_v = float(np.max(target_v))
-        self.corridors: dict[int, Any] = {}
         self.init_pose = initial_state[:3]
         self.init_v = float(initial_state[3])
+        self.row_lat = np.repeat(np.arange(n_lat), n_long)
+        # the paths' vertices concatenated: path l is rows off[l] .. off[l] + n_vert[l] - 1 of the flat arrays
+        self._n_vert = np.array([len(pa.progress) for pa in paths], dtype=np.int64)
+        self._off = np.concatenate([[0], np.cumsum(self._n_vert)[:-1]]).astype(np.int64)
+        self._prog_flat = np.concatenate([pa.progress for pa in paths])
+        self._states_flat = np.concatenate([pa.states for pa in paths])
+        self._lengths = np.array([pa.length for pa in paths], dtype=np.float64)
+        self._linestrings = np.array([pa.linestring for pa in paths], dtype=object)
+        self.corridors: np.ndarray | None = None
+        self._cands: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        fc = forecast
+        tokens = fc.tokens
+        n_poly = len(tokens)
+        self._usable = np.array([tok not in fc.collided for tok in tokens], dtype=bool)
+        self._is_red = np.array(["red_light" in tok for tok in tokens], dtype=bool)
+        # the speed a candidate would lead with (`_lead_velocity`): speed at t0, heading at t0, moving or not
+        src = fc.obj_index
+        self._lead_moving = np.zeros(n_poly, dtype=bool)
+        self._lead_speed = np.zeros(n_poly)
+        self._lead_heading = np.zeros(n_poly)
+        if fc.n_obj:
+            names = fc.all_names[src]
+            self._lead_moving[:fc.n_obj] = np.isin(names, DYNAMIC_TYPES) | (names == "ego")
+            vel = fc.all_velocity[src]
+            self._lead_speed[:fc.n_obj] = np.hypot(vel[:, 0], vel[:, 1])
+            self._lead_heading[:fc.n_obj] = fc.all_boxes[src, 2]
 
     def lateral(self, p: int) -> int:
         return p // self.n_long
 
-    def init(self, batch: list[int]) -> None:
-        path = self.paths[self.lateral(batch[0])]
-        prog = float(path.project(shapely.Point(self.init_pose[0], self.init_pose[1])))
-        self.idm[batch, 0, 0] = prog
-        self.idm[batch, 0, 1] = self.init_v
-        self.states[batch, 0] = path.interpolate([prog])[0]
+    def _interpolate(self, lay: "_Layout", distances: np.ndarray) -> np.ndarray:
+        """(R, 3) poses of the layout's rows at arc lengths (R,) on their paths (`PDMPath.interpolate`)."""
+        d = np.minimum(np.maximum(distances, PATH_MIN_DISTANCE_M), lay.length)  # np.clip's arithmetic
+        idx = np.empty(len(d), dtype=np.int64)
+        for lat, sl in lay.slices:
+            o = self._off[lat]
+            idx[sl] = np.searchsorted(self._prog_flat[o:o + self._n_vert[lat]], d[sl])
+        hi = np.minimum(np.maximum(idx, 1), lay.n_vert_m1) + lay.off
+        lo = hi - 1
+        x, st = self._prog_flat, self._states_flat
+        slope = (st[hi] - st[lo]) / (x[hi] - x[lo])[..., None]
+        out = slope * (d - x[lo])[..., None] + st[lo]
+        out[..., 2] = normalize_angle(out[..., 2])
+        out[np.isnan(out)] = 0.0
+        return out
 
-    def corridor(self, p: int):
-        lat = self.lateral(p)
-        if lat not in self.corridors:
-            path = self.paths[lat]
-            start = self.idm[p, 0, 0]
-            end = start + abs(self.max_target_v) * self.cfg.trajectory_steps * self.cfg.interval_s
-            line = path.substring(start, end)
-            self.corridors[lat] = line.buffer(self.cfg.ego_half_width_m, cap_style="square")
-        return self.corridors[lat]
+    def init(self) -> None:
+        """Progress 0 = the rear axle projected on each path, speed = the rear-axle vx; the corridors; the
+        leading-agent candidates of every map index."""
+        cfg = self.cfg
+        point = shapely.Point(self.init_pose[0], self.init_pose[1])
+        prog = np.asarray(shapely.line_locate_point(self._linestrings, point), dtype=np.float64)  # (L,)
+        lay = self.layout(np.arange(len(self.row_lat)), len(self.paths))
+        self.idm[:, 0, 0] = prog[self.row_lat]
+        self.idm[:, 0, 1] = self.init_v
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.states[:, 0] = self._interpolate(lay, self.idm[:, 0, 0])
+        lines = []
+        for lat, path in enumerate(self.paths):
+            start = self.idm[lat * self.n_long, 0, 0]
+            end = start + abs(self.max_target_v) * cfg.trajectory_steps * cfg.interval_s
+            lines.append(path.substring(start, end))
+        # quad_segs 16: the default of the geometry method upstream calls (the function's is 8)
+        self.corridors = shapely.buffer(np.array(lines, dtype=object), cfg.ego_half_width_m, quad_segs=16,
+                                        cap_style="square")
+        self._find_candidates()
 
-    def update_leading(self, batch: list[int], t: int) -> None:
-        if t % self.cfg.leading_agent_update_rate != 0:
-            self.lead[batch, t] = self.lead[batch, t - 1]
+    def _find_candidates(self) -> None:
+        """Per map index 1 .. n_maps - 1: (L, H) polygon index and centroid progress (-inf where unused)."""
+        fc, n_lat = self.fc, len(self.paths)
+        polys = fc.all_polygons()[1:]  # (n_maps - 1, n_poly)
+        n_loc, n_poly = polys.shape
+        empty = (np.zeros((n_lat, 0), dtype=np.int64), np.zeros((n_lat, 0)))
+        self._cands = {loc: empty for loc in range(1, n_loc + 1)}
+        if n_poly == 0:
             return
-        fc = self.fc
-        path = self.paths[self.lateral(batch[0])]
+        flat = polys.reshape(-1)
+        q_lat, q_flat = shapely.STRtree(flat, node_capacity=10).query(self.corridors, predicate="intersects")
+        q_loc, q_hit = np.divmod(q_flat, n_poly)
+        keep = self._usable[q_hit]
+        q_lat, q_loc, q_hit, q_flat = q_lat[keep], q_loc[keep], q_hit[keep], q_flat[keep]
+        if len(q_lat) == 0:
+            return
+        pr = shapely.line_locate_point(self._linestrings[q_lat], shapely.centroid(flat[q_flat]))
+        order = np.lexsort((q_hit, q_lat, q_loc))
+        q_lat, q_loc, q_hit, pr = q_lat[order], q_loc[order], q_hit[order], pr[order]
+        key = q_loc * n_lat + q_lat
+        counts = np.bincount(key, minlength=n_loc * n_lat).reshape(n_loc, n_lat)
+        starts = np.concatenate([[0], np.cumsum(counts.reshape(-1))])
+        col = np.arange(len(key)) - starts[key]
+        for loc in np.unique(q_loc):
+            width = int(counts[loc].max())
+            hit = np.zeros((n_lat, width), dtype=np.int64)
+            prog = np.full((n_lat, width), -np.inf)
+            m = slice(starts[loc * n_lat], starts[(loc + 1) * n_lat])
+            hit[q_lat[m], col[m]] = q_hit[m]
+            prog[q_lat[m], col[m]] = pr[m]
+            self._cands[int(loc) + 1] = (hit, prog)
+
+    def layout(self, rows: np.ndarray, groups: int) -> "_Layout":
+        lat = self.row_lat[rows]
+        slices = []
+        for g in range(groups):
+            m = len(rows) // groups
+            slices.append((int(lat[g * m]), slice(g * m, (g + 1) * m)))
+        if len(rows) and not np.array_equal(rows, np.arange(rows[0], rows[0] + len(rows))):
+            raise ValueError(f"generator rows must be contiguous, got {rows.tolist()}")
+        return _Layout(rows, slice(int(rows[0]), int(rows[0]) + len(rows)), groups, lat, slices,
+                       self._lengths[lat], self._n_vert[lat] - 1, self._off[lat], np.tile(np.arange(len(rows) // groups), groups))
+
+    def _first_in_tree_order(self, local: int, lat: int, cand: np.ndarray, dist: np.ndarray) -> int:
+        """Upstream's argmin over tied candidates: the first, in the map's STRtree query order, of the NaN
+        distances, else of the minimal ones. cand: (C,) polygon indices ahead; dist: (C,) their distances."""
+        pick = np.isnan(dist) if np.isnan(dist).any() else dist == np.min(dist)
+        chosen = set(cand[pick].tolist())
+        for h in self.fc.tree(local).query(self.corridors[lat], predicate="intersects"):
+            if int(h) in chosen:
+                return int(h)
+        raise AssertionError("a tied candidate missing from the map's STRtree query")  # pragma: no cover
+
+    def update_leading(self, lay: "_Layout", t: int) -> None:
+        """lead[rows, t]: (progress, speed, rear length) of the leading agent (the group's shared buffer)."""
+        cfg, fc, rows = self.cfg, self.fc, lay.sl
+        if t % cfg.leading_agent_update_rate != 0:
+            self.lead[rows, t] = self.lead[rows, t - 1]
+            return
         local = fc.local_index(t)
-        polys = fc.polygons(local)
-        hits = fc.tree(local).query(self.corridor(batch[0]), predicate="intersects")
-        hits = [int(h) for h in hits if fc.tokens[int(h)] not in fc.collided]
-        if hits:
-            obj_prog = np.asarray(path.project(shapely.centroid(polys[hits])), dtype=np.float64)
-        else:
-            obj_prog = np.zeros(0)
-        buf = np.zeros(3)
-        ego_polys = None
-        if hits:  # ego boxes at the previous poses, built once for the batch
-            ego_polys = polygons_from_corners(box_corners(ego_boxes(self.states[batch, t - 1], self.cfg)))
-        for bi, p in enumerate(batch):
-            cur = self.idm[p, t - 1, 0]
-            ahead = [h for h, pr in zip(hits, obj_prog) if pr > cur]
-            if ahead:
-                pose = self.states[p, t - 1]
-                d = shapely.distance(ego_polys[bi], polys[ahead])
-                j = int(np.argmin(d))
-                h = ahead[j]
-                buf[0] = cur + d[j]
-                if "red_light" not in fc.tokens[h]:
-                    buf[1] = self._lead_velocity(pose[2], h)
-            else:
-                buf[0] = self.paths[self.lateral(p)].length
-                buf[2] = self.cfg.ego_half_length_m
-            self.lead[p, t] = buf
+        hit, prog = self._cands[local]
+        lat = lay.lat
+        cur = self.idm[rows, t - 1, 0]  # (R,)
+        ahead = prog[lat] > cur[:, None]  # (R, H)
+        any_ahead = ahead.any(axis=1)
+        buf0 = lay.length.copy()
+        n_rows = len(lay.rows)
+        is_a = np.zeros(n_rows, dtype=bool)  # a leading object that sets the speed
+        v_sel = np.zeros(n_rows)
+        if any_ahead.any():
+            rr = np.nonzero(any_ahead)[0]
+            r_i, c_i = np.nonzero(ahead[rr])
+            prev = self.states[lay.rows[rr], t - 1]  # (A, 3)
+            ego = _ego_polygons(prev, cfg)
+            h_pair = hit[lat[rr][r_i], c_i]
+            d = np.full((len(rr), ahead.shape[1]), np.inf)
+            d[r_i, c_i] = shapely.distance(ego[r_i], fc.polygons(local)[h_pair])
+            j = np.argmin(d, axis=1)
+            dmin = d[np.arange(len(rr)), j]
+            h_sel = hit[lat[rr], j]
+            ties = (np.count_nonzero(d == dmin[:, None], axis=1) > 1) | np.isnan(dmin)
+            for a in np.nonzero(ties)[0]:
+                sel = ahead[rr[a]]
+                h_sel[a] = self._first_in_tree_order(local, int(lat[rr[a]]), hit[lat[rr[a]]][sel], d[a][sel])
+                dmin[a] = d[a][sel][hit[lat[rr[a]]][sel] == h_sel[a]][0]
+            buf0[rr] = cur[rr] + dmin
+            is_a[rr] = ~self._is_red[h_sel]
+            rel = normalize_angle(self._lead_heading[h_sel] - prev[:, 2])
+            v_sel[rr] = np.where(self._lead_moving[h_sel], self._lead_speed[h_sel] * np.cos(rel), 0.0)
+        # the buffer a group's rows share: speed from the last row that set it, rear length once a row had none
+        g, m = lay.groups, n_rows // lay.groups
+        pos = np.where(is_a, lay.pos, -1).reshape(g, m)
+        last = np.maximum.accumulate(pos, axis=1)
+        base = (np.arange(g) * m)[:, None]
+        buf1 = np.where(last >= 0, v_sel[np.maximum(last, 0) + base], 0.0).reshape(-1)
+        free = np.logical_or.accumulate((~any_ahead).reshape(g, m), axis=1).reshape(-1)
+        self.lead[rows, t, 0] = buf0
+        self.lead[rows, t, 1] = buf1
+        self.lead[rows, t, 2] = np.where(free, cfg.ego_half_length_m, 0.0)
 
-    def _lead_velocity(self, ego_heading: float, h: int) -> float:
-        fc = self.fc
-        i = fc.obj_index[h]
-        if fc.all_names[i] not in DYNAMIC_TYPES and fc.all_names[i] != "ego":
-            return 0.0
-        v = fc.all_velocity[i]
-        rel = normalize_angle(fc.all_boxes[i, 2] - ego_heading)
-        return float(np.hypot(v[0], v[1]) * np.cos(rel))
+    def run(self, rows: np.ndarray, groups: int, t_from: int, t_to: int) -> None:
+        """Steps t_from .. t_to (inclusive) of `rows` (contiguous, in groups of equal size sharing a path)."""
+        lay = self.layout(np.asarray(rows, dtype=np.int64), groups)
+        sl = lay.sl
+        target_v = self.target_v[sl]
+        with np.errstate(all="ignore"):
+            for t in range(t_from, t_to + 1):
+                self.update_leading(lay, t)
+                self.idm[sl, t] = _idm_propagate(self.idm[sl, t - 1], self.lead[sl, t], target_v, self.cfg)
+                self.states[sl, t] = self._interpolate(lay, self.idm[sl, t, 0])
 
-    def step(self, batch: list[int], t: int) -> None:
-        self.update_leading(batch, t)
-        self.idm[batch, t] = _idm_propagate(self.idm[batch, t - 1], self.lead[batch, t], self.target_v[batch],
-                                            self.cfg)
-        path = self.paths[self.lateral(batch[0])]
-        self.states[batch, t] = path.interpolate(self.idm[batch, t, 0])
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Rows of a generator run and their per-row path data: rows (R,) (= sl), groups G, lat (R,), slices [(lat, rows
+    of the group)], length (R,), n_vert_m1 (R,), off (R,), pos (R,) position within the group."""
+
+    rows: np.ndarray
+    sl: slice
+    groups: int
+    lat: np.ndarray
+    slices: list
+    length: np.ndarray
+    n_vert_m1: np.ndarray
+    off: np.ndarray
+    pos: np.ndarray
 
 
 def pdm_closed_context(base: ScoringContext, forecast: Forecast, cfg: PDMClosedConfig,
@@ -415,12 +582,8 @@ def run_pdm_closed(initial_state: np.ndarray, centerline: PDMPath, speed_limit_m
     limit = cfg.fallback_target_velocity_mps if speed_limit_mps is None else float(speed_limit_mps)
     target_v = fractions * limit
     gen = _Generator(paths, forecast, np.asarray(initial_state, dtype=np.float64), target_v, cfg)
-    n_long = len(fractions)
-    for lat in range(len(paths)):
-        batch = list(range(lat * n_long, (lat + 1) * n_long))
-        gen.init(batch)
-        for t in range(1, cfg.proposal_steps + 1):
-            gen.step(batch, t)
+    gen.init()
+    gen.run(np.arange(len(paths) * len(fractions)), len(paths), 1, cfg.proposal_steps)
     proposals = gen.states[:, :cfg.proposal_steps + 1].copy()
 
     simulated = _simulation.simulate(np.asarray(initial_state, dtype=np.float64), proposals, pdm_config)
@@ -431,8 +594,7 @@ def run_pdm_closed(initial_state: np.ndarray, centerline: PDMPath, speed_limit_m
     scores = np.asarray(normed.score, dtype=np.float64)
     best = int(np.argmax(scores))
     unstable = choice_unstable(normed, proposals, best, inner_cfg)
-    for t in range(cfg.proposal_steps + 1, cfg.trajectory_steps + 1):
-        gen.step([best], t)
+    gen.run(np.array([best]), 1, cfg.proposal_steps + 1, cfg.trajectory_steps)
     return PDMClosedResult(gen.states[best].copy(), proposals, simulated, scores, best, unstable)
 
 
