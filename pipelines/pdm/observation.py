@@ -127,25 +127,38 @@ def interpolate_observation(frames: Sequence[Frame], horizon_s: float) -> Observ
     step_times = np.arange(0, int(horizon_s / STEP_INTERVAL_S) + 1, 1, dtype=float) * STEP_INTERVAL_S
     n_steps = len(step_times)
 
+    # knots: every (frame, object) as (time, x, y, heading, vx, vy), grouped by track in first-appearance
+    # order, frame order within a track
     order: dict[str, int] = {}
-    knots: list[list[np.ndarray]] = []
     first: list[tuple[np.ndarray, np.ndarray, str, bool]] = []
+    rows, track_of = [], []
     for time_s, frame in zip(src_times, frames[:n_src]):
         gb = frame_boxes(frame)
-        for i in range(len(gb)):
-            tok = str(gb.tokens[i])
-            state = np.array([time_s, gb.boxes[i, 0], gb.boxes[i, 1], gb.boxes[i, 2],
-                              gb.velocity[i, 0], gb.velocity[i, 1]])
-            if tok not in order:
-                order[tok] = len(order)
-                knots.append([state])
+        if len(gb) == 0:
+            continue
+        ids = np.empty(len(gb), dtype=np.int64)
+        for i, tok in enumerate(gb.tokens.tolist()):
+            u = order.get(tok)
+            if u is None:
+                u = order[tok] = len(order)
                 first.append((gb.boxes[i].copy(), gb.velocity[i].copy(), str(gb.names[i]), bool(gb.is_agent[i])))
-            else:
-                knots[order[tok]].append(state)
+            ids[i] = u
+        r = np.empty((len(gb), 6))
+        r[:, 0] = time_s
+        r[:, 1:4] = gb.boxes[:, :3]
+        r[:, 4:6] = gb.velocity[:, :2]
+        rows.append(r)
+        track_of.append(ids)
+    if rows:
+        track_of_all = np.concatenate(track_of)
+        by_track = np.argsort(track_of_all, kind="stable")
+        knot_rows = np.concatenate(rows)[by_track]
+        bounds = np.searchsorted(track_of_all[by_track], np.arange(len(order) + 1))
+    knots = range(len(order))
 
     steps, tracks, boxes, vels = [], [], [], []
-    for u, klist in enumerate(knots):
-        k = np.array(klist, dtype=np.float64)
+    for u in knots:
+        k = knot_rows[bounds[u]:bounds[u + 1]]
         box0, vel0, _name, _agent = first[u]
         if k[0, 0] == k[-1, 0]:  # seen once (start == end): the original object in every step
             steps.append(np.arange(n_steps))

@@ -413,7 +413,15 @@ class _Generator:
         q_lat, q_loc, q_hit, q_flat = q_lat[keep], q_loc[keep], q_hit[keep], q_flat[keep]
         if len(q_lat) == 0:
             return
-        pr = shapely.line_locate_point(self._linestrings[q_lat], shapely.centroid(flat[q_flat]))
+        # a polygon that does not move (red lights, objects at rest) has the same centroid on every map:
+        # projected once per path
+        const = np.ones(n_poly, dtype=bool)
+        const[:fc.n_obj] = np.all(fc.obj_dxy == 0.0, axis=1)
+        geom_key = np.where(const[q_hit], q_hit, n_poly + q_flat)
+        _, first, inverse = np.unique(q_lat * (n_poly * (n_loc + 1)) + geom_key, return_index=True,
+                                      return_inverse=True)
+        pr = shapely.line_locate_point(self._linestrings[q_lat[first]], shapely.centroid(flat[q_flat[first]]))
+        pr = pr[inverse.reshape(-1)]
         order = np.lexsort((q_hit, q_lat, q_loc))
         q_lat, q_loc, q_hit, pr = q_lat[order], q_loc[order], q_hit[order], pr[order]
         key = q_loc * n_lat + q_lat
@@ -530,12 +538,12 @@ def pdm_closed_context(base: ScoringContext, forecast: Forecast, cfg: PDMClosedC
     """A ScoringContext holding PDM-Closed's forecast as its observation (collided tracks removed)."""
     keep = np.array([tok not in forecast.collided for tok in forecast.obj_tokens], dtype=bool)
     obj_ids = np.nonzero(keep)[0]
-    steps, tracks, boxes = [], [], []
-    for i in range(num_steps):
-        b = forecast.boxes_at(forecast.local_index(i))[obj_ids]
-        steps.append(np.full(len(obj_ids), i))
-        tracks.append(np.arange(len(obj_ids)))
-        boxes.append(b)
+    n = len(obj_ids)
+    res = forecast.config.observation_sample_res
+    # (T,) each step's map time, delta_t of forecast.local_index(step)
+    dt = (np.arange(num_steps) // res * res).astype(np.float64) * forecast.config.interval_s
+    boxes = np.repeat(forecast.obj_boxes[obj_ids][None], num_steps, axis=0)  # (T, n, 5), as boxes_at per step
+    boxes[:, :, :2] = boxes[:, :, :2] + dt[:, None, None] * forecast.obj_dxy[obj_ids][None]
     src = forecast.obj_index[obj_ids]
     names = forecast.all_names[src]
     is_agent = np.isin(names, DYNAMIC_TYPES + ("ego",))
@@ -543,9 +551,9 @@ def pdm_closed_context(base: ScoringContext, forecast: Forecast, cfg: PDMClosedC
     return dataclasses.replace(
         base,
         num_obs_steps=num_steps,
-        obj_step=np.concatenate(steps).astype(np.int64) if steps else np.zeros(0, np.int64),
-        obj_track=np.concatenate(tracks).astype(np.int64) if tracks else np.zeros(0, np.int64),
-        obj_box=np.concatenate(boxes) if boxes else np.zeros((0, 5)),
+        obj_step=np.repeat(np.arange(num_steps, dtype=np.int64), n),
+        obj_track=np.tile(np.arange(n, dtype=np.int64), num_steps),
+        obj_box=boxes.reshape(-1, 5),
         track_tokens=np.array([forecast.obj_tokens[i] for i in obj_ids], dtype=object),
         track_is_agent=is_agent,
         track_velocity=np.where(is_agent[:, None], forecast.all_velocity[src], 0.0),
