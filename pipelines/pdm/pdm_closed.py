@@ -25,6 +25,11 @@ and tag v1.1; shared/spec/navsim-metrics.md 6), as facts restated:
 - the 15 proposals (40 steps) are simulated with the LQR + bicycle and scored with the version's scorer
   (no history, so HC = 1; EP normalised over the 15), the best (first argmax) extended to 50 steps.
 
+As arrays: the 15 proposals advance together, one 10 Hz step at a time (the leading agent of step t needs the
+poses of step t - 1); the leading-agent candidates of all (path, map) pairs come from one bulk STRtree query
+before the loop, and the distances of all (proposal, candidate ahead) pairs of a step from one shapely call
+(`_Generator`). Bit-identical to the per-step implementation it replaced (tests/pdm/reference_pdm_closed.py).
+
 Units: metres, seconds, radians; global frame.
 """
 from __future__ import annotations
