@@ -48,6 +48,8 @@ def eval_cmd(
                                                         "scene's plan then depends on its batch at float rounding "
                                                         "[one scene per forward, as under NAVSIM]."),
     candidate_set: Optional[str] = typer.Option(None, "--candidate-set", help="unified, vocab or refined [unified]."),
+    decision: Optional[str] = typer.Option(None, "--decision", help="CdDrive's decision rule: sum_log, "
+                                                                    "log_weighted_sum or linear [the checkpoint's]."),
     num_candidates: Optional[int] = typer.Option(None, "--num-candidates", help="Keep the candidates of this many "
                                                                                 "anchors (seeded subset)."),
     score_candidates: Optional[bool] = typer.Option(None, "--score-candidates", help="Also score every candidate."),
@@ -85,7 +87,8 @@ def eval_cmd(
     spec = layer_config(AgentSpec, agent_toml, {"agent": agent, "checkpoint": None if checkpoint is None else str(checkpoint),
                                                 "targets": None if targets is None else str(targets), "device": device,
                                                 "candidate_set": candidate_set, "num_candidates": num_candidates,
-                                                "name": name, "batched_forward": batched_forward})
+                                                "name": name, "batched_forward": batched_forward,
+                                                "decision": decision})
     paths = DataPaths.resolve(data_root, maps_root, splits_dir)
     resolved = resolve_split(split, paths.data_root, paths.splits_dir, scene_filter_path=scene_filter,
                              data_split=data_split)

@@ -32,6 +32,7 @@ from pipelines.core.geometry import constant_velocity_poses, global_to_local
 from pipelines.features.batch import PlannerInputs
 from pipelines.pdm.context import ScoringContext, StateIndex
 from pipelines.planner.output import SOURCE_OTHER, SOURCE_VOCAB, PlanOutput, concat_outputs
+from pipelines.planner.config import DECISION_RULES
 from pipelines.planner.planner import NOISE_SEED_SCHEME, input_seeds
 
 log = logging.getLogger(__name__)
@@ -284,6 +285,7 @@ class PlannerAgent:
         candidate_set: unified | vocab | refined.
         num_candidates: plan with this many anchors (a seeded random subset of the vocabulary), None = all.
         subset_seed: seed of that subset.
+        decision: CdDrive's decision rule at inference (None: the checkpoint's; `PlannerConfig.decision`).
         batched_forward: one forward per batch instead of one per scene.
     """
 
@@ -293,7 +295,7 @@ class PlannerAgent:
 
     def __init__(self, planner: PlannerLike, kind: str = "cddrive", *, name: str | None = None,
                  device: str = "cpu", candidate_set: str = "unified", num_candidates: int | None = None,
-                 subset_seed: int = 0, batched_forward: bool = False):
+                 subset_seed: int = 0, decision: str | None = None, batched_forward: bool = False):
         if kind not in PLANNER_AGENTS:
             raise ConfigError(f"planner agent kind {kind!r}", expected=f"one of {PLANNER_AGENTS}")
         have = str(getattr(planner, "kind", ""))
@@ -304,16 +306,20 @@ class PlannerAgent:
                                   "--preset ego-status-mlp` / `transfuser[-small]` and --agent cddrive for the others")
         if candidate_set not in CANDIDATE_SETS:
             raise ConfigError(f"candidate set {candidate_set!r}", expected=f"one of {CANDIDATE_SETS}")
-        if kind in TRAJECTORY_PLANNERS and (candidate_set != "unified" or num_candidates is not None):
-            raise ConfigError(f"candidate-set variants of {kind}", expected="a CdDrive checkpoint",
-                              fix=f"drop --candidate-set / --num-candidates for {kind}")
+        if kind in TRAJECTORY_PLANNERS and (candidate_set != "unified" or num_candidates is not None
+                                            or decision is not None):
+            raise ConfigError(f"candidate-set or decision variants of {kind}", expected="a CdDrive checkpoint",
+                              fix=f"drop --candidate-set / --num-candidates / --decision for {kind}")
+        if decision is not None and decision not in DECISION_RULES:
+            raise ConfigError(f"decision rule {decision!r}", expected=f"one of {DECISION_RULES}")
         self.planner, self.kind, self.device = planner, kind, device
         self.candidate_set, self.num_candidates, self.subset_seed = candidate_set, num_candidates, subset_seed
-        self.batched_forward = bool(batched_forward)
+        self.batched_forward, self.decision = bool(batched_forward), decision
         subset = anchor_subset(int(getattr(planner, "num_anchors", 0)), num_candidates, subset_seed)
         self.anchors = None if subset is None else torch.as_tensor(subset, dtype=torch.int64)
         variant = "" if candidate_set == "unified" and num_candidates is None else \
             f"-{candidate_set}" + ("" if num_candidates is None else f"{num_candidates}")
+        variant += "" if decision is None else f"-{decision}"
         self.name = name or f"{kind}{variant}"
 
     @property
@@ -325,7 +331,7 @@ class PlannerAgent:
         """How this agent plans, for the eval manifest: the noise-seed scheme (None: no diffusion noise) and
         the forward ("per-scene" | "batched")."""
         return {"noise_seed": NOISE_SEED_SCHEME if self.kind == "cddrive" else None,
-                "forward": "batched" if self.batched_forward else "per-scene"}
+                "forward": "batched" if self.batched_forward else "per-scene", "decision": self.decision}
 
     def plan(self, batch: SceneBatch) -> PlanOutput:
         if batch.inputs is None:
@@ -343,8 +349,9 @@ class PlannerAgent:
             if self.kind in TRAJECTORY_PLANNERS:
                 out = self.planner.plan(inputs.to(self.device))
             else:
+                extra = {} if self.decision is None else {"decision": self.decision}
                 out = self.planner.plan(inputs.to(self.device), candidate_set=self.candidate_set,
-                                        anchors=self.anchors, seeds=seeds)
+                                        anchors=self.anchors, seeds=seeds, **extra)
         return _to_cpu(out)
 
 

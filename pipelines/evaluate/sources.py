@@ -235,7 +235,8 @@ class AgentSpec:
     agent: one of AGENT_NAMES (default: cddrive when a checkpoint is given); checkpoint: `cddrive train`'s
     last.pt (cddrive, ego-status-mlp); targets: `cddrive cache-metrics` output of the evaluated split
     (vocab-oracle, with the vocabulary); device: cpu | cuda | auto; candidate_set / num_candidates /
-    subset_seed: the planner's inference-time candidate-set variant; name: the row label; batched_forward:
+    subset_seed: the planner's inference-time candidate-set variant; decision: the decision rule the scores
+    are combined with (None: the checkpoint's; one of DECISION_RULES); name: the row label; batched_forward:
     run the planner on a whole batch per forward (faster; the plan then depends on the batch at float
     rounding) instead of one scene per forward, as NAVSIM's adapter does (the default).
     """
@@ -247,6 +248,7 @@ class AgentSpec:
     candidate_set: str = "unified"
     num_candidates: int | None = None
     subset_seed: int = 0
+    decision: str | None = None
     name: str | None = None
     batched_forward: bool = False
 
@@ -298,7 +300,7 @@ def build_agent(spec: AgentSpec, benchmark: str, *, vocabulary: np.ndarray | Non
             kind = str(getattr(planner, "kind", kind))
         return PlannerAgent(planner, kind, name=spec.name, device=device, candidate_set=spec.candidate_set,
                             num_candidates=spec.num_candidates, subset_seed=spec.subset_seed,
-                            batched_forward=spec.batched_forward)
+                            decision=spec.decision, batched_forward=spec.batched_forward)
     if spec.checkpoint:
         raise ConfigError(f"agent {kind} takes no checkpoint", fix="drop --checkpoint, or use --agent cddrive")
     if spec.batched_forward:

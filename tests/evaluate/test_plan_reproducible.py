@@ -156,3 +156,18 @@ def test_per_scene_agent_output_is_the_concatenation_of_single_scene_plans(tiny_
     with pytest.raises(DataFormatError, match="candidate layouts"):
         concat_outputs([singles[0], PlannerAgent(agent.planner, candidate_set="vocab").plan(
             SceneBatch(("a",), None, PlannerInputs(None, inputs.lidar[:1], inputs.status[:1])))])
+
+
+def test_decision_rule_at_inference(tiny_checkpoint):
+    """--decision re-ranks the same candidates with another rule: same candidates and sub-scores, other decision
+    scores; the agent is named after the rule and records it; a trajectory planner or an unknown rule is refused."""
+    from pipelines.core.errors import ConfigError
+    planner = Planner.load(tiny_checkpoint)
+    batch = SceneBatch(("a", "b", "c"), None, _toy_inputs(3))
+    default, linear = PlannerAgent(planner), PlannerAgent(planner, decision="linear")
+    assert linear.name == "cddrive-linear" and linear.provenance["decision"] == "linear"
+    a, b = default.plan(batch), linear.plan(batch)
+    assert torch.equal(a.candidates, b.candidates) and torch.equal(a.sub_scores, b.sub_scores)
+    assert not torch.allclose(a.score, b.score)
+    with pytest.raises(ConfigError, match="decision rule"):
+        PlannerAgent(planner, decision="max")
