@@ -357,14 +357,20 @@ def refined_offsets(candidates: dict[str, CandidateSet]) -> list[tuple[int, np.n
     return out
 
 
-def refinement_stats(candidates: dict[str, CandidateSet]) -> dict[str, float | int]:
+def displacements(offsets: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
+    """(R,) each refined candidate's mean over its n poses of |offset| (m), from `refined_offsets`."""
+    return np.asarray([np.linalg.norm(o, axis=-1).mean() for _, o in offsets])
+
+
+def refinement_stats(candidates: dict[str, CandidateSet],
+                     offsets: Sequence[tuple[int, np.ndarray]] | None = None) -> dict[str, float | int]:
     """How far the refiner moves its anchors. A refined candidate's displacement is the mean over its n poses
-    of |offset| (`refined_offsets`). Returns the counts, the mean / median / 10th / 90th percentile
-    displacement (m) and `offset_scene_std_m`: per anchor, the standard deviation over scenes of its (n, 2)
-    offset, averaged over poses, coordinates and anchors (0 when every anchor moves the same way in every
-    scene, i.e. the refiner ignores the scene)."""
-    offsets = refined_offsets(candidates)
-    d = np.asarray([np.linalg.norm(o, axis=-1).mean() for _, o in offsets])
+    of |offset| (`refined_offsets`, computed here unless given). Returns the counts, the mean / median / 10th /
+    90th percentile displacement (m) and `offset_scene_std_m`: per anchor, the standard deviation over scenes
+    of its (n, 2) offset, averaged over poses, coordinates and anchors (0 when every anchor moves the same way
+    in every scene, i.e. the refiner ignores the scene)."""
+    offsets = refined_offsets(candidates) if offsets is None else offsets
+    d = displacements(offsets)
     by_anchor: dict[int, list[np.ndarray]] = {}
     for a, o in offsets:
         by_anchor.setdefault(a, []).append(o)
@@ -374,14 +380,14 @@ def refinement_stats(candidates: dict[str, CandidateSet]) -> dict[str, float | i
             "offset_scene_std_m": float(np.mean(spread)) if spread else None}
 
 
-def refinement_panel(runs: Sequence[tuple[str, dict[str, CandidateSet]]]):
-    """Histogram (log-spaced bins, 1 mm .. 30 m) of the refined-to-anchor displacement of every run."""
+def refinement_panel(runs: Sequence[tuple[str, np.ndarray, dict[str, float | int]]]):
+    """Histogram (log-spaced bins, 1 mm .. 30 m) of every run's refined-to-anchor displacements.
+
+    runs: (label, `displacements` (R,), `refinement_stats`) per run."""
     fig = figure(900, 420)
     ax = fig.add_subplot(1, 1, 1)
     bins = np.logspace(-3, np.log10(30.0), 61)
-    for label, cands in runs:
-        d = np.asarray([np.linalg.norm(o, axis=-1).mean() for _, o in refined_offsets(cands)])
-        st = refinement_stats(cands)
+    for label, d, st in runs:
         ax.hist(np.clip(d, bins[0], bins[-1]), bins=bins, histtype="step", linewidth=1.6,
                 label=f"{label}: median {st['median_m']:.3g} m, across-scene offset std {st['offset_scene_std_m'] or 0:.3g} m")
     ax.set_xscale("log")
@@ -492,11 +498,13 @@ def plot_runs(eval_dirs: Sequence[str | Path], out_dir: str | Path, config: Plot
         ctxs = {t: store.load(t) for t in picks}
         written.append(save_figure(hatna_panel(picks, with_h, without, ctxs), out_dir / "hatna.png"))
     if "refinement" in config.panels:
-        runs = [(label, read_candidates(d, [str(t) for t in np.asarray(sc.tokens)[np.asarray(sc.valid)]]))
-                for d, label, sc in zip(dirs, labels, scores)]
-        stats = {label: refinement_stats(c) for label, c in runs}
+        runs = []
+        for d, label, sc in zip(dirs, labels, scores):
+            cands = read_candidates(d, [str(t) for t in np.asarray(sc.tokens)[np.asarray(sc.valid)]])
+            offsets = refined_offsets(cands)
+            runs.append((label, displacements(offsets), refinement_stats(cands, offsets)))
         written.append(save_figure(refinement_panel(runs), out_dir / "refinement.png"))
-        written.append(write_json_atomic(out_dir / "refinement.json", stats))
+        written.append(write_json_atomic(out_dir / "refinement.json", {label: st for label, _, st in runs}))
     return written
 
 
