@@ -24,8 +24,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from proc_tree import descendants
 
 from pipelines.core.executors import ExecutorConfig
+
 from pipelines.synth.stage import SynthConfig, generate_world
 
 if os.environ.get("CI"):
@@ -61,28 +63,10 @@ def _short_tmpdir(prefix: str) -> Path:
     return Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))
 
 
-def _parents() -> dict[int, int]:
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    return parents
-
-
 def _busy_workers(roots: set[int]) -> list[int]:
     """Ray workers running one of our tasks (process title `ray::_apply`) among the descendants of `roots`."""
-    parents = _parents()
-    found, todo = set(), list(roots)
-    while todo:
-        p = todo.pop()
-        kids = {c for c, pp in parents.items() if pp == p} - found
-        found |= kids
-        todo.extend(kids)
     busy = []
-    for pid in found:
+    for pid in descendants(*roots):
         try:
             if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::_apply"):
                 busy.append(pid)

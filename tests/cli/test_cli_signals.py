@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from proc_tree import descendants
 
 from pipelines.core.executors import ExecutorConfig
+
 from pipelines.synth.stage import SynthConfig, generate_world
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -58,23 +60,6 @@ def _output(proc: subprocess.Popen) -> str:
     return proc.log_path.read_text()
 
 
-def _descendants(pid: int) -> set[int]:
-    parents: dict[int, int] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    found, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        kids = {c for c, pp in parents.items() if pp == p} - found
-        found |= kids
-        todo.extend(kids)
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -97,7 +82,7 @@ def _wait_for(predicate, timeout: float, proc: subprocess.Popen) -> None:
 
 def _signal_and_wait(proc: subprocess.Popen, sig: int, group: bool) -> tuple[int, float, str, set[int]]:
     """Send `sig` (to the group or the process); returns (rc, seconds to exit, output, children still alive)."""
-    children = _descendants(proc.pid)
+    children = descendants(proc.pid)
     assert children, "the pool's processes should be running"
     t0 = time.monotonic()
     (os.killpg if group else os.kill)(proc.pid, sig)
@@ -160,7 +145,7 @@ def test_kill_9_leaves_no_process_behind(world, tmp_path):
                    str(world / "vocab.npy"), "--out", str(tmp_path / "t"), "--cache-dir", str(cache),
                    "--workers", "2"], tmp_path)
     _wait_for(lambda: len(_shards(cache)) >= 1, 120, proc)
-    children = _descendants(proc.pid)
+    children = descendants(proc.pid)
     assert len(children) >= 3  # two workers, the forkserver (and the resource tracker)
     rc, _, _, alive = _signal_and_wait(proc, signal.SIGKILL, group=False)
     assert rc == -signal.SIGKILL
