@@ -227,8 +227,8 @@ def perception_cache(model: torch.nn.Module, dataset: Dataset, collate: Callable
 
     build=False (processes other than the main one) only opens it."""
     sha = trunk_hash(model)
-    directory = cache_directory(model, store_hash, tokens, root)
-    key = directory.name
+    key = cache_key(sha, store_hash, tokens)
+    directory = Path(root) / key
     if build and not is_built(directory):
         log.info("perception cache: computing the frozen trunk of %d scenes -> %s", len(tokens), directory)
         build_cache(model.perception, dataset, collate, directory, key,
